@@ -1,0 +1,396 @@
+"""Initial configurations: random sequential insertion, a loose lattice, the thesis's layered start,
+and positions from an array or a file.
+
+All of them run on the host in NumPy (they run once per packing) and return float64 arrays of shape
+(N, 3). Randomness comes from a JAX key (:func:`hsjax.rng.numpy_generator`), so the same seed gives
+the same start.
+
+Random sequential insertion is vectorised: each round proposes one candidate for each of the next
+``batch`` unplaced spheres, rejects candidates that overlap an already placed sphere (a cell grid
+makes that O(candidates)), then accepts the survivors greedily in index order against each other.
+That is exactly sequential insertion with the candidates in that order. After ``max_attempts``
+candidates in total it stops with :class:`InsertionError`, which says how many spheres fitted.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Optional, Sequence, Tuple
+
+import numpy as np
+
+from . import rng as rng_lib
+from . import space
+
+__all__ = [
+    "InsertionError",
+    "random_insertion",
+    "lattice",
+    "layered",
+    "from_array",
+    "load_positions",
+    "allowed_bounds",
+    "check_configuration",
+]
+
+
+class InsertionError(ValueError):
+    """The initial configuration could not be built; the message says how many spheres fitted."""
+
+
+def allowed_bounds(scene, diameters=None) -> Tuple[np.ndarray, np.ndarray]:
+    """Per-sphere lower and upper bounds of the centre on each axis, (N, 3) each [length].
+
+    Periodic axes get (-inf, inf) (coordinates wrap); walled x/y get (r, L - r); a non-periodic z
+    gets (r, ceiling - r) or (r, inf) with a free top. Touching a wall is allowed.
+    """
+    diam = np.asarray(scene.diameters if diameters is None else diameters, dtype=np.float64)
+    r = 0.5 * diam
+    box = np.asarray(scene.box, dtype=np.float64)
+    lo = np.full((diam.size, 3), -np.inf)
+    hi = np.full((diam.size, 3), np.inf)
+    for axis in range(2):
+        if not scene.periodic[axis]:
+            lo[:, axis] = r
+            hi[:, axis] = box[axis] - r
+    if not scene.periodic[2]:
+        lo[:, 2] = r
+        if scene.has_ceiling:
+            hi[:, 2] = float(scene.ceiling_height) - r
+    return lo, hi
+
+
+def _insertion_bounds(scene, diam, z_low=None):
+    """Sampling box per sphere for insertion: like allowed_bounds but finite, inside [0, H]."""
+    box = np.asarray(scene.box, dtype=np.float64)
+    r = 0.5 * diam
+    lo = np.zeros((diam.size, 3))
+    hi = np.zeros((diam.size, 3))
+    height = scene.insertion_height
+    for axis in range(3):
+        length = box[axis] if axis < 2 else height
+        if scene.periodic[axis]:
+            lo[:, axis], hi[:, axis] = 0.0, length
+        else:
+            lo[:, axis], hi[:, axis] = r, length - r
+    if z_low is not None and not scene.periodic[2]:
+        lo[:, 2] = np.maximum(lo[:, 2], z_low + r)
+    return lo, hi
+
+
+class _Grid:
+    """A host-side cell grid over placed spheres (cell side >= largest diameter)."""
+
+    def __init__(self, scene, d_max):
+        self.box = np.asarray(scene.box, dtype=np.float64)
+        self.periodic = scene.periodic
+        height = scene.insertion_height
+        extent = np.array([self.box[0], self.box[1], height if not scene.periodic[2] else self.box[2]])
+        self.count = np.maximum(1, np.floor(extent / d_max)).astype(np.int64)
+        for axis in range(3):
+            if self.periodic[axis] and self.count[axis] < 3:
+                self.count[axis] = 1
+        self.side = extent / self.count
+
+    def coords(self, pos):
+        c = np.floor(space.wrap_numpy(pos, self.box, self.periodic) / self.side).astype(np.int64)
+        for axis in range(3):
+            if self.periodic[axis]:
+                c[:, axis] %= self.count[axis]
+            else:
+                c[:, axis] = np.clip(c[:, axis], 0, self.count[axis] - 1)
+        return c
+
+    def flat(self, c):
+        return (c[:, 0] * self.count[1] + c[:, 1]) * self.count[2] + c[:, 2]
+
+
+def random_insertion(
+    scene,
+    key,
+    *,
+    fixed: Optional[np.ndarray] = None,
+    z_low: Optional[float] = None,
+    max_attempts: Optional[int] = None,
+    batch: int = 512,
+) -> np.ndarray:
+    """Random sequential insertion of all (remaining) spheres, overlaps rejected.
+
+    Args:
+        scene: the :class:`~hsjax.scene.Scene`.
+        key: JAX key or int seed.
+        fixed: optional (M, 3) positions of spheres ``0..M-1`` already in place (not moved).
+        z_low: optional lowest floor of the insertion region for the remaining spheres [length].
+        max_attempts: total candidate budget; default ``max(200 N, 100000)``.
+        batch: candidates proposed per round.
+
+    Returns:
+        (N, 3) float64 positions.
+
+    Raises:
+        InsertionError: when the budget runs out, with the number of spheres that fitted.
+    """
+    n = scene.num_spheres
+    diam = np.asarray(scene.diameters, dtype=np.float64)
+    d_max = float(diam.max())
+    gen = rng_lib.numpy_generator(rng_lib.as_key(key))
+    lo, hi = _insertion_bounds(scene, diam, z_low)
+    if np.any(hi < lo):
+        raise InsertionError(f"init: the insertion region is thinner than a sphere (z_low = {z_low})")
+    grid = _Grid(scene, d_max)
+    box = grid.box
+    positions = np.zeros((n, 3))
+    placed = np.zeros(n, dtype=bool)
+    if fixed is not None:
+        fixed = np.asarray(fixed, dtype=np.float64)
+        positions[: len(fixed)] = fixed
+        placed[: len(fixed)] = True
+    budget = max(200 * n, 100_000) if max_attempts is None else int(max_attempts)
+    attempts = 0
+    offsets = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)])
+    while not placed.all():
+        if attempts >= budget:
+            raise InsertionError(
+                f"init: random insertion placed {int(placed.sum())} of {n} spheres in {attempts} "
+                f"attempts (max_attempts = {budget}); the region holds no more at random sequential "
+                f"addition (about 0.38 packing fraction at best). Enlarge box[2] (the insertion "
+                f"height), use fewer spheres, or use init method 'lattice'."
+            )
+        todo = np.nonzero(~placed)[0][:batch]
+        attempts += len(todo)
+        cand = lo[todo] + (hi[todo] - lo[todo]) * gen.random((len(todo), 3))
+        cand_d = diam[todo]
+        # --- against placed spheres, through the grid
+        ok = np.ones(len(todo), dtype=bool)
+        idx_placed = np.nonzero(placed)[0]
+        if idx_placed.size:
+            pc = grid.flat(grid.coords(positions[idx_placed]))
+            order = np.argsort(pc, kind="stable")
+            sorted_cells = pc[order]
+            num_cells = int(np.prod(grid.count))
+            starts = np.searchsorted(sorted_cells, np.arange(num_cells + 1))
+            cap = int(np.max(starts[1:] - starts[:-1]))
+            cc = grid.coords(cand)
+            neigh = cc[:, None, :] + offsets[None]
+            inside = np.ones(neigh.shape[:2], dtype=bool)
+            for axis in range(3):
+                if grid.periodic[axis]:
+                    neigh[..., axis] %= grid.count[axis]
+                else:
+                    inside &= (neigh[..., axis] >= 0) & (neigh[..., axis] < grid.count[axis])
+                    neigh[..., axis] = np.clip(neigh[..., axis], 0, grid.count[axis] - 1)
+            cell_ids = grid.flat(neigh.reshape(-1, 3)).reshape(neigh.shape[:2])
+            cell_ids = np.where(inside, cell_ids, -1)
+            # Deduplicate cells per candidate (small grids repeat cells).
+            cell_ids = np.sort(cell_ids, axis=1)
+            dup = np.zeros_like(cell_ids, dtype=bool)
+            dup[:, 1:] = cell_ids[:, 1:] == cell_ids[:, :-1]
+            cell_ids = np.where(dup, -1, cell_ids)
+            slot = np.arange(cap)
+            start = np.where(cell_ids >= 0, starts[np.maximum(cell_ids, 0)], 0)
+            count = np.where(cell_ids >= 0, starts[np.maximum(cell_ids, 0) + 1] - start, 0)
+            member = start[..., None] + slot  # (m, 27, cap)
+            valid = slot < count[..., None]
+            member = np.where(valid, member, 0)
+            j = idx_placed[order[np.minimum(member, len(order) - 1)]]
+            dr = space.minimum_image_numpy(cand[:, None, None, :] - positions[j], box, grid.periodic)
+            r2 = np.sum(dr * dr, axis=-1)
+            contact = 0.5 * (cand_d[:, None, None] + diam[j])
+            ok = ~np.any(valid & (r2 < contact * contact), axis=(1, 2))
+        # --- greedy among this round's survivors, in index order
+        surv = np.nonzero(ok)[0]
+        if surv.size > 1:
+            dr = space.minimum_image_numpy(cand[surv, None, :] - cand[None, surv, :], box, grid.periodic)
+            r2 = np.sum(dr * dr, axis=-1)
+            contact = 0.5 * (cand_d[surv, None] + cand_d[None, surv])
+            clash = np.triu(r2 < contact * contact, k=1)
+            keep = np.ones(surv.size, dtype=bool)
+            for a in range(surv.size):
+                if keep[a] and clash[a].any():
+                    keep[np.nonzero(clash[a])[0]] = False
+            surv = surv[keep]
+        positions[todo[surv]] = cand[surv]
+        placed[todo[surv]] = True
+    return space.wrap_numpy(positions, box, scene.periodic)
+
+
+def lattice(scene, *, spacing: Optional[float] = None) -> np.ndarray:
+    """A loose simple-cubic lattice filled layer by layer from the floor.
+
+    Args:
+        scene: the scene.
+        spacing: lattice constant [length]; default ``1.1 d_max``. Periodic sides are divided into a
+            whole number of sites at least ``spacing`` apart.
+
+    Raises:
+        InsertionError: when N sites do not fit below the insertion height.
+    """
+    n = scene.num_spheres
+    diam = np.asarray(scene.diameters, dtype=np.float64)
+    d_max = float(diam.max())
+    a = 1.1 * d_max if spacing is None else float(spacing)
+    if a < d_max:
+        raise InsertionError(f"init.spacing: must be >= the largest diameter {d_max:g}, got {a:g}")
+    box = np.asarray(scene.box, dtype=np.float64)
+    sites_axis = []
+    for axis in range(2):
+        if scene.periodic[axis]:
+            count = int(math.floor(box[axis] / a))
+            sites_axis.append((np.arange(count) + 0.5) * box[axis] / max(count, 1))
+        else:
+            count = int(math.floor((box[axis] - d_max) / a)) + 1
+            sites_axis.append(0.5 * d_max + a * np.arange(count))
+    per_layer = len(sites_axis[0]) * len(sites_axis[1])
+    if per_layer == 0:
+        raise InsertionError(f"init: no lattice site of spacing {a:g} fits in the box {box.tolist()}")
+    layers = int(math.ceil(n / per_layer))
+    height = scene.insertion_height
+    if scene.periodic[2]:
+        z_sites = (np.arange(layers) + 0.5) * box[2] / layers
+        if layers > 1 and box[2] / layers < a:
+            raise InsertionError(f"init: {n} spheres need {layers} lattice layers of spacing {a:g}; "
+                                 f"only {int(box[2] // a) * per_layer} fit in box[2] = {box[2]:g}")
+    else:
+        z_sites = 0.5 * d_max + a * np.arange(layers)
+        if z_sites[-1] + 0.5 * d_max > height + 1e-12:
+            fit = (int(math.floor((height - d_max) / a)) + 1) * per_layer
+            raise InsertionError(f"init: {n} spheres need {layers} lattice layers of spacing {a:g}; "
+                                 f"only {fit} fit below the insertion height {height:g}")
+    zz, xx, yy = np.meshgrid(z_sites, sites_axis[0], sites_axis[1], indexing="ij")
+    sites = np.stack([xx.ravel(), yy.ravel(), zz.ravel()], axis=1)
+    return sites[:n].copy()
+
+
+def layered(scene, key, layers: Sequence[int], *, max_attempts: Optional[int] = None) -> np.ndarray:
+    """The thesis's two-species start (seed-spec 2.2): large spheres on a simple-cubic lattice on the
+    floor, small spheres inserted at random above them.
+
+    The first ``nv * nh * nw`` spheres of the scene must all have the largest diameter ``d_big``;
+    ``layers = (nv, nh, nw)`` = (layers up, columns along x, columns along y). Large sphere (i, j, k)
+    sits at ``(r + d_big j, r + d_big k, r + d_big i)``. Small spheres go in above ``z = nv d_big``.
+    """
+    if len(layers) != 3 or any((not isinstance(v, (int, np.integer))) or v < 1 for v in layers):
+        raise InsertionError(f"init.layers: expected three integers >= 1 (nv, nh, nw), got {layers!r}")
+    nv, nh, nw = (int(v) for v in layers)
+    nbig = nv * nh * nw
+    diam = np.asarray(scene.diameters, dtype=np.float64)
+    if nbig > scene.num_spheres:
+        raise InsertionError(f"init.layers: {nbig} large spheres exceed n = {scene.num_spheres}")
+    d_big = float(diam.max())
+    if not np.all(diam[:nbig] == d_big):
+        raise InsertionError(f"init.layers: the first {nbig} spheres must have the largest diameter {d_big:g}")
+    box = np.asarray(scene.box, dtype=np.float64)
+    r = 0.5 * d_big
+    if nh * d_big > box[0] + 1e-12 or nw * d_big > box[1] + 1e-12:
+        raise InsertionError(f"init.layers: {nh} x {nw} large spheres of d = {d_big:g} do not fit on the "
+                             f"{box[0]:g} x {box[1]:g} floor")
+    i, j, k = np.meshgrid(np.arange(nv), np.arange(nh), np.arange(nw), indexing="ij")
+    big = np.stack([r + d_big * j.ravel(), r + d_big * k.ravel(), r + d_big * i.ravel()], axis=1)
+    return random_insertion(scene, key, fixed=big, z_low=nv * d_big, max_attempts=max_attempts)
+
+
+def from_array(scene, positions) -> np.ndarray:
+    """Validate user positions: shape (N, 3), finite, inside the allowed region, no overlaps."""
+    pos = np.asarray(positions, dtype=np.float64)
+    n = scene.num_spheres
+    if pos.shape != (n, 3):
+        raise InsertionError(f"init.positions: expected shape ({n}, 3), got {pos.shape}")
+    if not np.all(np.isfinite(pos)):
+        raise InsertionError("init.positions: every coordinate must be finite (no NaN or inf)")
+    pos = space.wrap_numpy(pos, np.asarray(scene.box, np.float64), scene.periodic)
+    report = check_configuration(scene, pos)
+    if report["outside"]:
+        raise InsertionError(f"init.positions: {report['outside']} sphere(s) outside the allowed region "
+                             "(below the floor, through a wall or ceiling)")
+    if report["overlaps"]:
+        raise InsertionError(f"init.positions: {report['overlaps']} overlapping pair(s) "
+                             f"(worst overlap {report['worst_overlap']:.3g})")
+    return pos
+
+
+def load_positions(path) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+    """Read positions (and diameters if present) from ``.npz``, ``.npy``, ``.xyz`` or text.
+
+    ``.npz``: arrays ``positions`` (N, 3) or (B, N, 3) (member 0 is used) and optional ``diameters``.
+    ``.xyz``: (extended) XYZ; columns after the species name are x y z [and a diameter].
+    Text (``.csv``, ``.txt``, ``.dat``): rows ``x y z [d]`` separated by spaces or commas.
+    """
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise InsertionError(f"init.file: no such file {path!r}")
+    ext = os.path.splitext(path)[1].lower()
+    diam = None
+    try:
+        if ext == ".npz":
+            with np.load(path) as data:
+                if "positions" not in data:
+                    raise InsertionError(f"init.file: {path!r} has no array 'positions'")
+                pos = np.asarray(data["positions"], dtype=np.float64)
+                if pos.ndim == 3:
+                    pos = pos[0]
+                if "diameters" in data:
+                    diam = np.asarray(data["diameters"], dtype=np.float64)
+        elif ext == ".npy":
+            pos = np.load(path).astype(np.float64)
+        elif ext in (".xyz", ".extxyz"):
+            with open(path) as handle:
+                lines = handle.read().splitlines()
+            count = int(lines[0].split()[0])
+            rows = [line.split() for line in lines[2 : 2 + count]]
+            values = np.array([[float(v) for v in row[1:]] for row in rows])
+            pos = values[:, :3]
+            if values.shape[1] >= 4:
+                diam = values[:, 3]
+        else:
+            with open(path) as handle:
+                text = handle.read().replace(",", " ")
+            values = np.array(
+                [[float(v) for v in line.split()] for line in text.splitlines()
+                 if line.strip() and not line.lstrip().startswith("#")]
+            )
+            pos = values[:, :3]
+            if values.shape[1] >= 4:
+                diam = values[:, 3]
+    except InsertionError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any parse problem is the file's fault
+        raise InsertionError(f"init.file: could not read positions from {path!r}: {exc}") from exc
+    if pos.ndim != 2 or pos.shape[1] != 3:
+        raise InsertionError(f"init.file: expected (N, 3) positions in {path!r}, got shape {pos.shape}")
+    return pos, diam
+
+
+def check_configuration(scene, positions, *, tolerance: float = 0.0) -> dict:
+    """Count overlaps and wall violations in float64 (host; O(N^2) in blocks).
+
+    A pair overlaps when its minimum-image distance is below ``(d_i + d_j)/2 * (1 - tolerance)``.
+
+    Returns:
+        dict with ``overlaps`` (pairs), ``worst_overlap`` (largest ``(d_ij - r)/d_ij``),
+        ``min_gap`` (smallest ``r/d_ij - 1``), ``outside`` (spheres outside their bounds),
+        ``nonfinite`` (non-finite coordinates).
+    """
+    pos = np.asarray(positions, dtype=np.float64)
+    diam = np.asarray(scene.diameters, dtype=np.float64)
+    box = np.asarray(scene.box, dtype=np.float64)
+    n = pos.shape[0]
+    nonfinite = int(np.sum(~np.isfinite(pos)))
+    overlaps, worst, min_gap = 0, 0.0, np.inf
+    for start in range(0, n, 1024):
+        stop = min(n, start + 1024)
+        dr = space.minimum_image_numpy(pos[start:stop, None, :] - pos[None, :, :], box, scene.periodic)
+        r = np.sqrt(np.sum(dr * dr, axis=-1))
+        contact = 0.5 * (diam[start:stop, None] + diam[None, :])
+        gap = r / contact - 1.0
+        rows = np.arange(start, stop)
+        # Count each pair once (j > i); the diagonal is the sphere itself.
+        gap = np.where(np.arange(n)[None, :] <= rows[:, None], np.inf, gap)
+        overlaps += int(np.sum(gap < -tolerance))
+        if gap.size:
+            min_gap = min(min_gap, float(np.min(gap)))
+            worst = max(worst, float(-np.min(gap)))
+    lo, hi = allowed_bounds(scene, diam)
+    outside = int(np.sum(np.any((pos < lo) | (pos > hi), axis=1)))
+    return dict(overlaps=overlaps, worst_overlap=max(worst, 0.0), min_gap=min_gap, outside=outside,
+                nonfinite=nonfinite)

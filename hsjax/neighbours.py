@@ -1,0 +1,309 @@
+"""Fixed-capacity Verlet neighbour lists, built through a cell list, with an overflow flag.
+
+Validity. Sphere ``j`` is listed for ``i`` when their minimum-image distance at build time is below
+``(d_i + d_j) / 2 + skin``. During one sweep every sphere makes at most one trial move of length
+``<= sqrt(3) delta`` (a cube of half-side ``delta``), so if ``D`` is the largest displacement of
+any sphere since the build, at the start of the sweep, no unlisted pair can come into contact
+during the sweep as long as ``2 D + 2 sqrt(3) delta <= skin``. :func:`needs_rebuild` tests exactly
+that; the driver rebuilds *before* the sweep when it fails. Rebuilding is a pure accelerator: the
+list is order-independent, so when it is rebuilt never changes the trajectory.
+
+Capacity. ``K`` (neighbours per sphere) and the cell-list capacity are static shapes. When a
+sphere has more candidates than fit, :data:`~hsjax.state.ERROR_NEIGHBOUR_OVERFLOW` is raised in
+the returned flag, nothing is silently dropped *from the physics*: the host driver reallocates
+with a larger capacity and reruns the chunk from its saved start (``jax-md``'s documented loop).
+
+The cell list clips the cell index on non-periodic axes, so the end cells are open-ended: a pair
+closer than one cell side always lies in the same or adjacent cells, wherever the spheres are.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Tuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import space
+from .state import ERROR_CELL_OVERFLOW, ERROR_NEIGHBOUR_OVERFLOW
+
+__all__ = [
+    "NeighbourSpec",
+    "allocate",
+    "build",
+    "build_brute_force",
+    "needs_rebuild",
+    "max_displacement",
+]
+
+
+class NeighbourSpec(NamedTuple):
+    """Static shape of the neighbour structure (hashable; part of the compiled program).
+
+    Attributes:
+        capacity: K, neighbours stored per sphere.
+        grid: cells per axis of the build-time cell list (1 on an axis means "no binning").
+        cell_capacity: spheres per cell of the build-time cell list (0 = brute force O(N^2)).
+        cell_side: (3,) cell side per axis [length], as host floats.
+    """
+
+    capacity: int
+    grid: Tuple[int, int, int]
+    cell_capacity: int
+    cell_side: Tuple[float, float, float]
+
+
+def _cutoff_max(scene) -> float:
+    return scene.max_diameter + scene.neighbour_skin
+
+
+def _grid_for(scene) -> Tuple[Tuple[int, int, int], Tuple[float, float, float]]:
+    rc = _cutoff_max(scene) * (1.0 + 1e-6)
+    box = np.asarray(scene.box, dtype=np.float64)
+    grid, side = [], []
+    for axis in range(3):
+        length = box[axis]
+        if axis == 2 and not scene.periodic[2]:
+            length = max(scene.insertion_height, rc)
+        count = int(math.floor(length / rc))
+        # Fewer than 3 cells on a periodic axis would list a neighbour cell twice; use one bin.
+        if count < 3:
+            count = 1
+        grid.append(count)
+        side.append(length / count if scene.periodic[axis] else max(rc, length / count))
+    return tuple(grid), tuple(side)
+
+
+def allocate(scene, positions, active=None, *, margin: float = 1.3, minimum_density: float = 0.64) -> NeighbourSpec:
+    """Choose static capacities on the host from one (or a batch of) configuration(s).
+
+    ``K`` is the larger of the observed maximum times ``margin`` and the count expected at packing
+    fraction ``minimum_density`` (a pour densifies; a too-small ``K`` would only cost a rerun).
+
+    Args:
+        scene: the :class:`~hsjax.scene.Scene`.
+        positions: (N, 3) or (B, N, 3) [length].
+        active: optional (N,) or (B, N) bool.
+    """
+    pos = np.asarray(positions, dtype=np.float64)
+    if pos.ndim == 2:
+        pos = pos[None]
+    n = pos.shape[1]
+    if active is None:
+        act = np.ones(pos.shape[:2], dtype=bool)
+    else:
+        act = np.broadcast_to(np.asarray(active, dtype=bool), pos.shape[:2])
+    grid, side = _grid_for(scene)
+    diam = np.asarray(scene.diameters, dtype=np.float64)
+    skin = scene.neighbour_skin
+    counts_max, cell_max = 1, 1
+    for b in range(pos.shape[0]):
+        counts, cell_counts = _host_counts(pos[b], act[b], diam, np.asarray(scene.box, np.float64),
+                                           scene.periodic, skin, grid, side)
+        counts_max = max(counts_max, int(counts.max(initial=0)))
+        cell_max = max(cell_max, int(cell_counts.max(initial=0)))
+    d_mean = float(np.mean(diam))
+    rc = d_mean + skin
+    expected = minimum_density * 6.0 / math.pi / d_mean**3 * (4.0 / 3.0) * math.pi * rc**3
+    capacity = int(math.ceil(max(counts_max * margin, expected * 1.1))) + 2
+    capacity = min(capacity, max(n - 1, 1))
+    cell_volume = side[0] * side[1] * side[2]
+    expected_cell = minimum_density * 6.0 / math.pi / float(np.min(diam)) ** 3 * cell_volume * 1.15
+    cell_capacity = int(math.ceil(max(cell_max * margin, min(expected_cell, n)))) + 2
+    if grid == (1, 1, 1):
+        cell_capacity = 0  # brute force
+    return NeighbourSpec(capacity=max(capacity, 1), grid=grid, cell_capacity=cell_capacity,
+                         cell_side=side)
+
+
+def grow(spec: NeighbourSpec, error: int, n: int, factor: float = 1.5) -> NeighbourSpec:
+    """A larger spec after an overflow (host side)."""
+    capacity, cell_capacity = spec.capacity, spec.cell_capacity
+    if error & ERROR_NEIGHBOUR_OVERFLOW:
+        capacity = min(int(math.ceil(capacity * factor)) + 1, max(n - 1, 1))
+    if error & ERROR_CELL_OVERFLOW and cell_capacity > 0:
+        cell_capacity = min(int(math.ceil(cell_capacity * factor)) + 1, n)
+    return spec._replace(capacity=capacity, cell_capacity=cell_capacity)
+
+
+def _host_counts(pos, act, diam, box, periodic, skin, grid, side):
+    """Exact neighbour and cell counts with NumPy (host; used only to size capacities)."""
+    n = pos.shape[0]
+    counts = np.zeros(n, dtype=np.int64)
+    idx = np.nonzero(act)[0]
+    for start in range(0, len(idx), 512):
+        rows = idx[start:start + 512]
+        dr = space.minimum_image_numpy(pos[rows, None, :] - pos[None, idx, :], box, periodic)
+        r2 = np.sum(dr * dr, axis=-1)
+        cut = 0.5 * (diam[rows, None] + diam[None, idx]) + skin
+        close = r2 < cut * cut
+        close[np.arange(len(rows)), start + np.arange(len(rows))] = False
+        counts[rows] = close.sum(axis=1)
+    cells = _cell_coords_numpy(pos[idx], box, periodic, grid, side)
+    flat = (cells[:, 0] * grid[1] + cells[:, 1]) * grid[2] + cells[:, 2]
+    cell_counts = np.bincount(flat, minlength=grid[0] * grid[1] * grid[2])
+    return counts, cell_counts
+
+
+def _cell_coords_numpy(pos, box, periodic, grid, side):
+    out = np.zeros((pos.shape[0], 3), dtype=np.int64)
+    for axis in range(3):
+        if periodic[axis]:
+            wrapped = pos[:, axis] - box[axis] * np.floor(pos[:, axis] / box[axis])
+            out[:, axis] = np.floor(wrapped / side[axis]).astype(np.int64) % grid[axis]
+        else:
+            out[:, axis] = np.clip(np.floor(pos[:, axis] / side[axis]), 0, grid[axis] - 1)
+    return out
+
+
+def _pair_cutoff(scene, i_diam, j_diam, skin):
+    return 0.5 * (i_diam + j_diam) + skin
+
+
+def _running_count(mask):
+    """Inclusive running count of ``mask`` (..., G, C) along the flattened last two axes.
+
+    Two levels (inside each group of C, then across the G group totals) cost O(M (C + G)) instead
+    of the O(M^2) of XLA:CPU's reduce-window cumsum over M = G C entries.
+    """
+    m = mask.astype(jnp.int32)
+    inner = jnp.cumsum(m, axis=-1)
+    totals = inner[..., -1]
+    before = jnp.cumsum(totals, axis=-1) - totals
+    return (inner + before[..., None]).reshape(mask.shape[:-2] + (-1,))
+
+
+def _compact(mask, candidates, capacity, sentinel):
+    """Pack the True entries of ``mask`` (..., G, C) into (..., capacity) slots, in order.
+
+    The k-th True entry is found by a binary search of k + 1 in the running count (K log M work
+    per row); a scatter or a sort per row is many times slower on CPU.
+
+    Returns:
+        ``(packed (..., capacity) int32 padded with sentinel, count (...) int32)``.
+    """
+    running = _running_count(mask)
+    flat_candidates = candidates.reshape(running.shape)
+    wanted = jnp.arange(1, capacity + 1, dtype=jnp.int32)
+    search = jnp.vectorize(
+        lambda row: jnp.searchsorted(row, wanted, side="left", method="scan_unrolled"),
+        signature="(m)->(k)",
+    )
+    where = search(running)  # (..., capacity); M where fewer than k + 1 Trues
+    count = running[..., -1]
+    taken = jnp.take_along_axis(flat_candidates, jnp.minimum(where, running.shape[-1] - 1), axis=-1)
+    packed = jnp.where(wanted <= count[..., None], taken, sentinel)
+    return packed.astype(jnp.int32), count
+
+
+def _group_shape(n):
+    groups = max(1, int(math.ceil(math.sqrt(n))))
+    return (int(math.ceil(n / groups)), groups)
+
+
+def build_brute_force(scene, positions, active, capacity: int):
+    """O(N^2) reference build. Returns ``(neighbours (N, K) int32, error int32)``."""
+    n = scene.num_spheres
+    side, inverse_side = space.periodic_sides(scene.box, scene.periodic, positions.dtype)
+    diam = scene.diameters.astype(positions.dtype)
+    skin = jnp.asarray(scene.neighbour_skin, positions.dtype)
+
+    def row(i):
+        dr = space.minimum_image_kernel(positions - positions[i], side, inverse_side)
+        r2 = jnp.sum(dr * dr, axis=-1)
+        cut = _pair_cutoff(scene, diam[i], diam, skin)
+        mask = (r2 < cut * cut) & active & active[i] & (jnp.arange(n) != i)
+        groups = _group_shape(n)
+        pad = groups[0] * groups[1] - n
+        mask = jnp.concatenate([mask, jnp.zeros((pad,), bool)]).reshape(groups)
+        ids = jnp.arange(groups[0] * groups[1], dtype=jnp.int32).reshape(groups)
+        return _compact(mask, ids, capacity, n)
+
+    neighbours, counts = jax.lax.map(row, jnp.arange(n, dtype=jnp.int32), batch_size=min(n, 512))
+    error = jnp.where(jnp.any(counts > capacity), ERROR_NEIGHBOUR_OVERFLOW, 0).astype(jnp.int32)
+    return neighbours, error
+
+
+def build(scene, positions, active, spec: NeighbourSpec):
+    """Build the Verlet list of one packing (jittable; ``spec`` is static).
+
+    Args:
+        scene: :class:`~hsjax.scene.Scene`.
+        positions: (N, 3) [length].
+        active: (N,) bool; inactive spheres neither have nor appear as neighbours.
+        spec: static :class:`NeighbourSpec`.
+
+    Returns:
+        ``(neighbours (N, K) int32 with padding N, error int32 bitmask)``.
+    """
+    if spec.cell_capacity == 0:
+        return build_brute_force(scene, positions, active, spec.capacity)
+    n = scene.num_spheres
+    dtype = positions.dtype
+    grid = spec.grid
+    num_cells = grid[0] * grid[1] * grid[2]
+    cap = spec.cell_capacity
+    side, inverse_side = space.periodic_sides(scene.box, scene.periodic, dtype)
+    cell_side = jnp.asarray(spec.cell_side, dtype)
+    wrapped = space.wrap_kernel(positions, side, inverse_side)
+    coords = jnp.floor(wrapped / cell_side).astype(jnp.int32)
+    grid_arr = jnp.asarray(grid, jnp.int32)
+    periodic = jnp.asarray(scene.periodic)
+    coords = jnp.where(periodic, jnp.mod(coords, grid_arr), jnp.clip(coords, 0, grid_arr - 1))
+    cell_id = (coords[:, 0] * grid[1] + coords[:, 1]) * grid[2] + coords[:, 2]
+    cell_id = jnp.where(active, cell_id, num_cells)  # inactive spheres go to a dropped bin
+
+    order = jnp.argsort(cell_id)
+    sorted_cells = cell_id[order]
+    first = jnp.searchsorted(sorted_cells, jnp.arange(num_cells + 1, dtype=jnp.int32))
+    rank = jnp.arange(n, dtype=jnp.int32) - first[jnp.minimum(sorted_cells, num_cells)]
+    table = jnp.full((num_cells + 1, cap), n, dtype=jnp.int32)
+    table = table.at[sorted_cells, rank].set(order.astype(jnp.int32), mode="drop")
+    per_cell = first[1:] - first[:-1]
+    cell_error = jnp.where(jnp.any(per_cell > cap), ERROR_CELL_OVERFLOW | ERROR_NEIGHBOUR_OVERFLOW, 0)
+
+    offsets = []
+    for dx in ((-1, 0, 1) if grid[0] >= 3 else (0,)):
+        for dy in ((-1, 0, 1) if grid[1] >= 3 else (0,)):
+            for dz in ((-1, 0, 1) if grid[2] >= 3 else (0,)):
+                offsets.append((dx, dy, dz))
+    offsets = jnp.asarray(offsets, jnp.int32)  # (M, 3)
+    diam = scene.diameters.astype(dtype)
+    skin = jnp.asarray(scene.neighbour_skin, dtype)
+    positions_pad = jnp.concatenate([positions, jnp.zeros((1, 3), dtype)])
+    diam_pad = jnp.concatenate([diam, jnp.zeros((1,), dtype)])
+    active_pad = jnp.concatenate([active, jnp.zeros((1,), bool)])
+
+    def row(i):
+        c = coords[i] + offsets  # (M, 3) neighbour cells
+        c = jnp.where(periodic, jnp.mod(c, grid_arr), c)
+        inside = jnp.all((c >= 0) & (c < grid_arr), axis=1)
+        ids = jnp.where(inside, (c[:, 0] * grid[1] + c[:, 1]) * grid[2] + c[:, 2], num_cells)
+        cand = table[ids]  # (M, cap)
+        dr = space.minimum_image_kernel(positions_pad[cand] - positions[i], side, inverse_side)
+        r2 = jnp.sum(dr * dr, axis=-1)
+        cut = 0.5 * (diam[i] + diam_pad[cand]) + skin
+        mask = active_pad[cand] & (cand != i) & (r2 < cut * cut) & active[i]
+        return _compact(mask, cand, spec.capacity, n)
+
+    # Rows in blocks: bounded memory for large N, vectorised within a block.
+    neighbours, counts = jax.lax.map(row, jnp.arange(n, dtype=jnp.int32), batch_size=min(n, 1024))
+    error = jnp.where(jnp.any(counts > spec.capacity), ERROR_NEIGHBOUR_OVERFLOW, 0) | cell_error
+    return neighbours, error.astype(jnp.int32)
+
+
+def max_displacement(scene, positions, reference_positions, active):
+    """Largest minimum-image displacement of an active sphere since the build [length]."""
+    side, inverse_side = space.periodic_sides(scene.box, scene.periodic, positions.dtype)
+    dr = space.minimum_image_kernel(positions - reference_positions, side, inverse_side)
+    return jnp.sqrt(jnp.max(jnp.where(active, jnp.sum(dr * dr, axis=-1), 0.0)))
+
+
+def needs_rebuild(scene, positions, reference_positions, active, max_move):
+    """True when the list might miss a contact during the next sweep (see module docstring)."""
+    drift = max_displacement(scene, positions, reference_positions, active)
+    reach = 2.0 * math.sqrt(3.0) * max_move
+    # A relative margin of 1e-5 absorbs rounding of the distances themselves.
+    return 2.0 * drift + reach > scene.neighbour_skin * (1.0 - 1e-5)

@@ -1,0 +1,338 @@
+"""The run driver: fixed-length jitted chunks of sweeps, a host loop between them.
+
+A chunk is one jitted ``lax.scan`` over ``chunk`` sweeps of the whole ensemble. Its body rebuilds
+the Verlet lists when needed, makes one sweep of every member and updates an optional per-member
+*monitor* (for example a pour's convergence test, which freezes a member once it has settled, so
+converged members stop changing while the rest go on). The body emits reduced per-sweep
+observables (:class:`~hsjax.state.SweepInfo`), never configurations.
+
+Between chunks the host:
+
+* checks the error bits; on a neighbour or cell overflow it enlarges the capacity (a new static
+  shape), rebuilds the list of the chunk's *start* state and reruns the chunk, so no neighbour is
+  ever dropped from the physics;
+* updates the progress bar, appends the trace, and calls the user's callback (checkpoints).
+
+Every chunk has the same length, so a run compiles once per (scene statics, capacity); sweeps past
+the requested total are run frozen (they change nothing).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from typing import Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import metropolis as mp
+from . import neighbours as nbr_lib
+from . import rng as rng_lib
+from .state import (
+    ERROR_CELL_OVERFLOW,
+    ERROR_NEIGHBOUR_OVERFLOW,
+    ERROR_NONFINITE,
+    PackingState,
+    SweepInfo,
+    SweepParams,
+    describe_error,
+)
+
+__all__ = [
+    "Ensemble",
+    "Monitor",
+    "RunResult",
+    "make_ensemble",
+    "params_table",
+    "run_chunk",
+    "run_sweeps",
+    "TRACE_COUNTER",
+]
+
+OVERFLOW_BITS = ERROR_NEIGHBOUR_OVERFLOW | ERROR_CELL_OVERFLOW
+
+# Incremented each time the chunk body is traced (tests assert no recompilation).
+TRACE_COUNTER = {"chunk": 0}
+
+
+@dataclasses.dataclass
+class Ensemble:
+    """Everything a run needs besides the protocol (host object, not a pytree).
+
+    Attributes:
+        scene: the :class:`~hsjax.scene.Scene`.
+        state: batched :class:`PackingState` (leading axis B).
+        spec: static :class:`~hsjax.neighbours.NeighbourSpec`.
+        cell_capacity: static checkerboard cell capacity (0 for sequential).
+        order_key: the ensemble's visiting-order key.
+        member_keys: (B,) keys.
+        diameters, weights: (B, N) per-member arrays.
+        independent_orders: sequential strategy only: per-member visiting orders.
+    """
+
+    scene: object
+    state: PackingState
+    spec: nbr_lib.NeighbourSpec
+    cell_capacity: int
+    order_key: jax.Array
+    member_keys: jax.Array
+    diameters: jax.Array
+    weights: jax.Array
+    independent_orders: bool = False
+
+    @property
+    def size(self) -> int:
+        return int(self.state.positions.shape[0])
+
+
+def make_ensemble(scene, positions, *, seed=0, active=None, order_key=None, member_keys=None,
+                  diameters=None, masses=None, independent_orders=False) -> Ensemble:
+    """Build an :class:`Ensemble` from (B, N, 3) start positions.
+
+    Args:
+        scene: the scene.
+        positions: (N, 3) or (B, N, 3) [length].
+        seed: int seed or key; gives the order key and member keys (unless given explicitly).
+        active: optional (B, N) mask of real (non-padding) spheres.
+        order_key, member_keys: explicit keys (to rerun one member of an ensemble alone).
+        diameters, masses: optional (B, N) per-member values (padded size scans).
+    """
+    pos = np.asarray(positions)
+    if pos.ndim == 2:
+        pos = pos[None]
+    batch = pos.shape[0]
+    okey, mkeys, _ = rng_lib.ensemble_keys(seed, batch)
+    if order_key is not None:
+        okey = order_key
+    if member_keys is not None:
+        mkeys = jnp.asarray(member_keys)
+        if mkeys.ndim == 0:
+            mkeys = mkeys[None]
+    state, spec = mp.ensemble_init(scene, pos, active)
+    d, w = mp.member_arrays(scene, batch, diameters, masses)
+    capacity = mp.checkerboard_capacity(scene, pos) if scene.strategy == "checkerboard" else 0
+    return Ensemble(scene=scene, state=state, spec=spec, cell_capacity=capacity, order_key=okey,
+                    member_keys=mkeys, diameters=d, weights=w, independent_orders=independent_orders)
+
+
+def params_table(scene, batch: int, num_sweeps: int, *, temperature=None, max_move=None,
+                 gravity_strength=None, lift=None, frozen=None) -> SweepParams:
+    """A (num_sweeps, B) parameter table; each argument may be a scalar, (B,), (S,) or (S, B)."""
+    dtype = scene.float_dtype
+
+    def leaf(value, default, kind=dtype):
+        value = default if value is None else value
+        arr = jnp.asarray(value, kind)
+        if arr.ndim == 1 and arr.shape[0] == num_sweeps and num_sweeps != batch:
+            arr = arr[:, None]
+        return jnp.broadcast_to(arr, (num_sweeps, batch)).astype(kind)
+
+    return SweepParams(
+        temperature=leaf(temperature, scene.temperature),
+        max_move=leaf(max_move, scene.max_move),
+        gravity_strength=leaf(gravity_strength, scene.gravity_strength),
+        lift=leaf(lift, 0.0),
+        frozen=leaf(frozen, False, bool),
+    )
+
+
+class Monitor(NamedTuple):
+    """An in-scan per-member monitor (static functions; its state is a pytree with leading B).
+
+    ``init(batch) -> monitor_state``;
+    ``update(monitor_state, info, sweep_index, frozen_now) -> (monitor_state, frozen_next (B,))``;
+    ``frozen(monitor_state) -> (B,) bool`` (members frozen at the start of a chunk).
+    Monitors must be hashable (they are static arguments): build them from module-level functions
+    and ``functools.partial`` with hashable arguments.
+    """
+
+    init: Callable
+    update: Callable
+    frozen: Callable
+
+
+def _chunk_impl(scene, order_key, member_keys, state, table, diameters, weights, monitor_state,
+                start_index, *, spec, cell_capacity, independent_orders, monitor):
+    TRACE_COUNTER["chunk"] += 1
+
+    def body(carry, x):
+        st, mstate, frozen_mon = carry
+        par, idx = x
+        par = par._replace(frozen=par.frozen | frozen_mon)
+        st, info = mp.ensemble_sweep(scene, spec, order_key, member_keys, st, par, diameters, weights,
+                                     cell_capacity=cell_capacity,
+                                     independent_orders=independent_orders)
+        if monitor is not None:
+            mstate, frozen_mon = monitor.update(mstate, info, idx, par.frozen)
+        return (st, mstate, frozen_mon), info
+
+    batch = state.positions.shape[0]
+    frozen0 = jnp.zeros((batch,), bool)
+    if monitor is not None:
+        frozen0 = monitor.frozen(monitor_state)
+    num = table.temperature.shape[0]
+    index = start_index + jnp.arange(num, dtype=jnp.int32)
+    (state, monitor_state, _), infos = jax.lax.scan(body, (state, monitor_state, frozen0), (table, index))
+    return state, monitor_state, infos
+
+
+_chunk_jit = jax.jit(_chunk_impl, static_argnames=("spec", "cell_capacity", "independent_orders", "monitor"))
+
+
+def run_chunk(ens: Ensemble, table: SweepParams, monitor=None, monitor_state=None, start_index=0):
+    """Run one chunk (no host checks). Returns ``(state, monitor_state, infos (S, B))``."""
+    return _chunk_jit(ens.scene, ens.order_key, ens.member_keys, ens.state, table, ens.diameters,
+                      ens.weights, monitor_state, jnp.asarray(start_index, jnp.int32), spec=ens.spec,
+                      cell_capacity=ens.cell_capacity, independent_orders=ens.independent_orders,
+                      monitor=monitor)
+
+
+@dataclasses.dataclass
+class RunResult:
+    """What :func:`run_sweeps` returns.
+
+    Attributes:
+        ensemble: the ensemble after the run (its ``state`` is the final state).
+        infos: dict of per-sweep arrays, each (S, B): accepted, attempted, potential_energy,
+            z_min, z_max, rebuilt.
+        sweeps: sweeps run (S).
+        wall_time: seconds spent in chunks (compile excluded when ``warmup=True``).
+        trial_moves: total trial moves attempted (active, non-frozen).
+        reruns: chunks rerun after an overflow.
+        monitor_state: the final monitor state (or None).
+    """
+
+    ensemble: Ensemble
+    infos: dict
+    sweeps: int
+    wall_time: float
+    trial_moves: int
+    reruns: int
+    monitor_state: object = None
+
+    @property
+    def trial_moves_per_second(self) -> float:
+        return self.trial_moves / self.wall_time if self.wall_time > 0 else float("nan")
+
+
+def _regrow(ens: Ensemble, error: int) -> Ensemble:
+    """Bigger capacities after an overflow; rebuild the lists of the (unchanged) start state."""
+    n = ens.scene.num_spheres
+    spec = nbr_lib.grow(ens.spec, error, n) if error & ERROR_NEIGHBOUR_OVERFLOW else ens.spec
+    if error & ERROR_CELL_OVERFLOW and ens.spec.cell_capacity > 0:
+        spec = nbr_lib.grow(spec, ERROR_CELL_OVERFLOW, n)
+    cell_capacity = ens.cell_capacity
+    if error & ERROR_CELL_OVERFLOW and ens.scene.strategy == "checkerboard":
+        cell_capacity = min(n, int(math.ceil(cell_capacity * 1.5)) + 1)
+    state = ens.state
+    neighbours, build_error = jax.jit(jax.vmap(lambda p, a: nbr_lib.build(ens.scene, p, a, spec)))(
+        state.positions, state.active)
+    state = state._replace(neighbours=neighbours, reference_positions=state.positions,
+                           error=(state.error & ~OVERFLOW_BITS) | build_error)
+    return dataclasses.replace(ens, state=state, spec=spec, cell_capacity=cell_capacity)
+
+
+def run_sweeps(
+    ens: Ensemble,
+    num_sweeps: int,
+    *,
+    chunk: int = 200,
+    table_fn: Optional[Callable[[int, int], SweepParams]] = None,
+    monitor: Optional[Monitor] = None,
+    monitor_state=None,
+    stop_fn: Optional[Callable] = None,
+    callback: Optional[Callable] = None,
+    progress: bool = False,
+    description: str = "sweeps",
+    warmup: bool = False,
+    max_reruns: int = 20,
+) -> RunResult:
+    """Run ``num_sweeps`` sweeps of the ensemble in chunks of ``chunk``.
+
+    Args:
+        ens: the ensemble (not modified; the result holds the new one).
+        num_sweeps: sweeps to run (rounded up to whole chunks; surplus sweeps are frozen).
+        chunk: sweeps per jitted chunk (constant, so one compilation).
+        table_fn: ``table_fn(start, length) -> SweepParams (length, B)``; default: the scene's
+            values for every sweep.
+        monitor, monitor_state: optional in-scan monitor (see :class:`Monitor`).
+        stop_fn: ``stop_fn(monitor_state) -> bool`` checked between chunks to end early.
+        callback: ``callback(ens, done, infos_chunk, monitor_state)`` between chunks.
+        progress: show a tqdm progress bar on stderr.
+        warmup: compile on a throw-away copy first so ``wall_time`` excludes compilation.
+
+    Raises:
+        RuntimeError: on a non-finite coordinate, or overflow persisting after ``max_reruns``.
+    """
+    if isinstance(num_sweeps, bool) or not isinstance(num_sweeps, (int, np.integer)) or num_sweeps < 0:
+        raise ValueError(f"num_sweeps: expected an integer >= 0, got {num_sweeps!r}")
+    if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
+        raise ValueError(f"chunk: expected an integer >= 1, got {chunk!r}")
+    scene = ens.scene
+    batch = ens.size
+    if table_fn is None:
+        def table_fn(start, length):
+            return params_table(scene, batch, length)
+    if monitor is not None and monitor_state is None:
+        monitor_state = monitor.init(batch)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=num_sweeps, desc=description, file=sys.stderr, leave=False,
+                   disable=not sys.stderr.isatty() and progress != "always")
+    done, reruns, wall, trials = 0, 0, 0.0, 0
+    collected = []
+    if warmup and num_sweeps > 0:
+        table = table_fn(0, chunk)
+        jax.block_until_ready(run_chunk(ens, table, monitor, monitor_state, 0))
+    while done < num_sweeps:
+        length = chunk
+        table = table_fn(done, length)
+        if done + length > num_sweeps:
+            surplus = jnp.arange(length) >= (num_sweeps - done)
+            table = table._replace(frozen=table.frozen | surplus[:, None])
+        start = time.perf_counter()
+        state, new_mstate, infos = run_chunk(ens, table, monitor, monitor_state, done)
+        error = int(np.bitwise_or.reduce(np.asarray(state.error)))
+        elapsed = time.perf_counter() - start
+        if error & OVERFLOW_BITS:
+            reruns += 1
+            if reruns > max_reruns:
+                raise RuntimeError(f"capacity overflow persists after {max_reruns} reallocations "
+                                   f"({describe_error(error)})")
+            ens = _regrow(ens, error)
+            continue
+        if error & ERROR_NONFINITE:
+            raise RuntimeError("a non-finite coordinate appeared; this is a bug, please report it "
+                               f"(scene {scene.to_dict()})")
+        wall += elapsed
+        ens = dataclasses.replace(ens, state=state)
+        monitor_state = new_mstate
+        infos_np = {k: np.asarray(v) for k, v in infos._asdict().items()}
+        keep = min(length, num_sweeps - done)
+        infos_np = {k: v[:keep] for k, v in infos_np.items()}
+        trials += int(infos_np["attempted"].sum())
+        collected.append(infos_np)
+        done += keep
+        if bar is not None:
+            bar.update(keep)
+            acc = infos_np["accepted"].sum() / max(1, infos_np["attempted"].sum())
+            bar.set_postfix(energy=f"{float(infos_np['potential_energy'][-1].mean()):.5g}",
+                            acceptance=f"{acc:.3f}")
+        if callback is not None:
+            callback(ens, done, infos_np, monitor_state)
+        if stop_fn is not None and stop_fn(monitor_state):
+            break
+    if bar is not None:
+        bar.close()
+    if collected:
+        infos_all = {k: np.concatenate([c[k] for c in collected]) for k in collected[0]}
+    else:
+        infos_all = {k: np.zeros((0, batch)) for k in SweepInfo._fields}
+    return RunResult(ensemble=ens, infos=infos_all, sweeps=done, wall_time=wall, trial_moves=trials,
+                     reruns=reruns, monitor_state=monitor_state)
