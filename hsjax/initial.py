@@ -113,7 +113,7 @@ def random_insertion(
     fixed: Optional[np.ndarray] = None,
     z_low: Optional[float] = None,
     max_attempts: Optional[int] = None,
-    batch: int = 512,
+    batch: Optional[int] = None,
 ) -> np.ndarray:
     """Random sequential insertion of all (remaining) spheres, overlaps rejected.
 
@@ -123,7 +123,7 @@ def random_insertion(
         fixed: optional (M, 3) positions of spheres ``0..M-1`` already in place (not moved).
         z_low: optional lowest floor of the insertion region for the remaining spheres [length].
         max_attempts: total candidate budget; default ``max(200 N, 100000)``.
-        batch: candidates proposed per round.
+        batch: candidates proposed per round; default ``max(512, N // 8)``.
 
     Returns:
         (N, 3) float64 positions.
@@ -147,6 +147,7 @@ def random_insertion(
         positions[: len(fixed)] = fixed
         placed[: len(fixed)] = True
     budget = max(200 * n, 100_000) if max_attempts is None else int(max_attempts)
+    batch = max(512, n // 8) if batch is None else int(batch)
     attempts = 0
     offsets = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)])
     while not placed.all():
@@ -157,7 +158,11 @@ def random_insertion(
                 f"addition (about 0.38 packing fraction at best). Enlarge box[2] (the insertion "
                 f"height), use fewer spheres, or use init method 'lattice'."
             )
-        todo = np.nonzero(~placed)[0][:batch]
+        unplaced = np.nonzero(~placed)[0][:batch]
+        # Several candidates per remaining sphere late in the insertion, so every round proposes
+        # about `batch` candidates (rounds, not candidates, are what costs here).
+        repeats = max(1, batch // len(unplaced))
+        todo = np.tile(unplaced, repeats)
         attempts += len(todo)
         cand = lo[todo] + (hi[todo] - lo[todo]) * gen.random((len(todo), 3))
         cand_d = diam[todo]
@@ -198,18 +203,19 @@ def random_insertion(
             r2 = np.sum(dr * dr, axis=-1)
             contact = 0.5 * (cand_d[:, None, None] + diam[j])
             ok = ~np.any(valid & (r2 < contact * contact), axis=(1, 2))
-        # --- greedy among this round's survivors, in index order
+        # --- among this round's survivors: keep a candidate only if it clashes with no earlier
+        # survivor (a conservative, vectorised form of sequential acceptance: still random
+        # sequential addition, with candidates that clash with an earlier proposal discarded).
         surv = np.nonzero(ok)[0]
         if surv.size > 1:
             dr = space.minimum_image_numpy(cand[surv, None, :] - cand[None, surv, :], box, grid.periodic)
             r2 = np.sum(dr * dr, axis=-1)
             contact = 0.5 * (cand_d[surv, None] + cand_d[None, surv])
             clash = np.triu(r2 < contact * contact, k=1)
-            keep = np.ones(surv.size, dtype=bool)
-            for a in range(surv.size):
-                if keep[a] and clash[a].any():
-                    keep[np.nonzero(clash[a])[0]] = False
-            surv = surv[keep]
+            surv = surv[~clash.any(axis=0)]
+        # One candidate per sphere: the first surviving one.
+        _, first = np.unique(todo[surv], return_index=True)
+        surv = surv[first]
         positions[todo[surv]] = cand[surv]
         placed[todo[surv]] = True
     return space.wrap_numpy(positions, box, scene.periodic)

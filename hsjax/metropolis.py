@@ -427,8 +427,10 @@ def checkerboard_sweep_one(scene, cell_capacity: int, member_key, state: Packing
     num_cells = grid[0] * grid[1] * grid[2]
     sweep = state.sweep
     box = scene.box.astype(dtype)
-    extent = jnp.stack([box[0], box[1], box[2] if scene.periodic[2] else
-                        jnp.asarray(scene.insertion_height, dtype)])
+    height = box[2]
+    if scene.has_ceiling:
+        height = jnp.minimum(height, scene.ceiling_height.astype(dtype))
+    extent = jnp.stack([box[0], box[1], height])
     width = extent / jnp.asarray(grid, dtype)
     side, inverse_side = space.periodic_sides(scene.box, scene.periodic, dtype)
     periodic = jnp.asarray(scene.periodic)
@@ -514,7 +516,7 @@ def checkerboard_sweep_one(scene, cell_capacity: int, member_key, state: Packing
         new = jnp.where(ok[:, None], trial, old)
         target = jnp.where(valid[:, None], own, 3 * (n + 1))  # out of range -> dropped
         flat = flat.at[target].set(new, mode="drop", unique_indices=True)
-        return (flat, accepted + jnp.sum(ok.astype(jnp.int32))), None
+        return (flat, accepted + jnp.sum(ok, dtype=jnp.int32)), None
 
     (flat, accepted), _ = jax.lax.scan(body, (flat0, jnp.zeros((), jnp.int32)), (steps_colour, steps_slot))
     return flat[: 3 * n].reshape(n, 3), accepted, error

@@ -155,7 +155,7 @@ class Scene:
             dtype: ``"float32"`` (default) or ``"float64"`` (needs ``jax_enable_x64``).
             strategy: ``"sequential"`` (the thesis's sphere-by-sphere sweep) or ``"checkerboard"``.
             neighbour_skin: Verlet skin [length], > ``2 sqrt(3) delta``; default
-                ``2 sqrt(3) delta + d_max / 10``, reduced to fit small periodic boxes.
+                ``2 sqrt(3) delta + 0.3 d_max``, reduced to fit small periodic boxes.
 
         Raises:
             SceneError: naming the offending field and its valid range.
@@ -253,7 +253,7 @@ class Scene:
         minimum_skin = 2.0 * SQRT3 * delta
         periodic_sides = [box[a] for a in range(3) if periodic[a]]
         if neighbour_skin is None:
-            skin = minimum_skin + 0.1 * d_max
+            skin = minimum_skin + 0.3 * d_max
             if periodic_sides:
                 fit = 0.5 * min(periodic_sides) - d_max
                 skin = min(skin, 0.999 * fit)

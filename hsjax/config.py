@@ -1,0 +1,226 @@
+"""Scene files (TOML): one physical scene, its initial configuration and a protocol list.
+
+Contract (keys are case-sensitive; unknown keys are an error)::
+
+    n = 1000
+    box = [3.0, 3.0, 5.0]           # Lx, Ly, H (H bounds the initial insertion)
+    diameter = 0.3                  # or: diameters = [...] (one per sphere)
+    periodic = [true, true, false]  # default
+    ceiling = false                 # or a height
+    gravity = true
+    temperature = 0.0               # T* = kT / (m_ref g d_ref); 0 = athermal
+    max_move = 0.05                 # delta; default d_ref / 6
+    seed = 0
+    dtype = "float32"               # or "float64"
+    strategy = "sequential"         # or "checkerboard"
+    # optional: gravity_strength, masses, reference_diameter, neighbour_skin, thermal
+
+    [init]
+    method = "random"               # "random" | "lattice" | "layered" | "file"
+    # random: max_attempts; lattice: spacing; layered: layers = [nv, nh, nw]; file: path
+
+    [[protocol]]
+    kind = "pour"                   # criterion, window, tolerance, eps, max_sweeps, fortran_mean
+    [[protocol]]
+    kind = "sample"                 # sweeps, equilibrate, every
+
+Every problem is reported as :class:`ConfigError` (a ``ValueError``) naming the key and the valid
+range, before anything is compiled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import numbers
+import os
+from typing import List, Optional
+
+try:  # Python >= 3.11
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+    import tomli as tomllib  # type: ignore
+
+from .scene import Scene, SceneError
+
+__all__ = ["ConfigError", "RunSpec", "InitSpec", "ProtocolSpec", "load_scene_file", "parse_config",
+           "PROTOCOL_KINDS", "INIT_METHODS"]
+
+SCENE_KEYS = {
+    "n", "box", "diameter", "diameters", "periodic", "ceiling", "gravity", "gravity_strength",
+    "temperature", "thermal", "max_move", "masses", "reference_diameter", "dtype", "strategy",
+    "neighbour_skin",
+}
+TOP_KEYS = SCENE_KEYS | {"seed", "init", "protocol", "replicas"}
+INIT_METHODS = {
+    "random": {"max_attempts"},
+    "lattice": {"spacing"},
+    "layered": {"layers", "max_attempts"},
+    "file": {"path"},
+}
+PROTOCOL_KINDS = {
+    "pour": {"criterion", "window", "tolerance", "eps", "max_sweeps", "fortran_mean", "chunk"},
+    "sample": {"sweeps", "equilibrate", "every"},
+}
+
+
+class ConfigError(ValueError):
+    """Invalid scene file; the message names the key and the valid values."""
+
+
+@dataclasses.dataclass(frozen=True)
+class InitSpec:
+    """How the initial configuration is made."""
+
+    method: str = "random"
+    options: dict = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass(frozen=True)
+class ProtocolSpec:
+    """One entry of the protocol list."""
+
+    kind: str
+    options: dict = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """A parsed scene file."""
+
+    scene: Scene
+    init: InitSpec
+    protocols: List[ProtocolSpec]
+    seed: int
+    replicas: int = 1
+    source: Optional[str] = None
+
+
+def _int(key, value, low=0):
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ConfigError(f"{key}: expected an integer >= {low}, got {value!r}")
+    if value < low:
+        raise ConfigError(f"{key}: must be >= {low}, got {value}")
+    return int(value)
+
+
+def _number(key, value, low=0.0, strict=False):
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ConfigError(f"{key}: expected a number, got {value!r}")
+    value = float(value)
+    if value != value or value in (float("inf"), float("-inf")):
+        raise ConfigError(f"{key}: must be finite, got {value!r}")
+    if value < low or (strict and value == low):
+        raise ConfigError(f"{key}: must be {'>' if strict else '>='} {low:g}, got {value:g}")
+    return value
+
+
+def _check_protocol(index: int, entry) -> ProtocolSpec:
+    where = f"protocol[{index}]"
+    if not isinstance(entry, dict):
+        raise ConfigError(f"{where}: expected a table with a 'kind', got {entry!r}")
+    if "kind" not in entry:
+        raise ConfigError(f"{where}.kind: missing; one of {sorted(PROTOCOL_KINDS)}")
+    kind = entry["kind"]
+    if kind not in PROTOCOL_KINDS:
+        raise ConfigError(f"{where}.kind: must be one of {sorted(PROTOCOL_KINDS)}, got {kind!r}")
+    options = {k: v for k, v in entry.items() if k != "kind"}
+    unknown = set(options) - PROTOCOL_KINDS[kind]
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)} for kind '{kind}'; allowed "
+                          f"{sorted(PROTOCOL_KINDS[kind])}")
+    if kind == "sample":
+        options["sweeps"] = _int(f"{where}.sweeps", options.get("sweeps", 1000), low=1)
+        options["equilibrate"] = _int(f"{where}.equilibrate", options.get("equilibrate", 0), low=0)
+        options["every"] = _int(f"{where}.every", options.get("every", 100), low=1)
+    elif kind == "pour":
+        if "criterion" in options and options["criterion"] not in ("plateau", "thesis"):
+            raise ConfigError(f"{where}.criterion: must be 'plateau' or 'thesis', got {options['criterion']!r}")
+        for key in ("window", "max_sweeps", "chunk"):
+            if key in options:
+                options[key] = _int(f"{where}.{key}", options[key], low=1)
+        for key in ("tolerance", "eps"):
+            if key in options:
+                options[key] = _number(f"{where}.{key}", options[key], low=0.0)
+        if "fortran_mean" in options and not isinstance(options["fortran_mean"], bool):
+            raise ConfigError(f"{where}.fortran_mean: expected true or false, got {options['fortran_mean']!r}")
+    return ProtocolSpec(kind=kind, options=options)
+
+
+def parse_config(data: dict, source: Optional[str] = None) -> RunSpec:
+    """Validate a parsed TOML document and build the :class:`RunSpec`."""
+    if not isinstance(data, dict):
+        raise ConfigError("scene file: expected a TOML table at the top level")
+    unknown = set(data) - TOP_KEYS
+    if unknown:
+        raise ConfigError(f"unknown key(s) {sorted(unknown)}; allowed: {sorted(TOP_KEYS)}")
+    for key in ("n", "box"):
+        if key not in data:
+            raise ConfigError(f"{key}: missing (required)")
+    scene_args = {k: v for k, v in data.items() if k in SCENE_KEYS and k not in ("n", "box")}
+    if "periodic" in scene_args and not isinstance(scene_args["periodic"], list):
+        raise ConfigError(f"periodic: expected a list of three booleans, got {scene_args['periodic']!r}")
+    for key in ("dtype", "strategy"):
+        if key in scene_args and not isinstance(scene_args[key], str):
+            raise ConfigError(f"{key}: expected a string, got {scene_args[key]!r}")
+    try:
+        scene = Scene.create(data["n"], data["box"], **scene_args)
+    except SceneError as exc:
+        raise ConfigError(str(exc)) from None
+    except TypeError as exc:
+        raise ConfigError(f"scene: {exc}") from None
+    seed = _int("seed", data.get("seed", 0), low=0)
+    replicas = _int("replicas", data.get("replicas", 1), low=1)
+
+    init = data.get("init", {"method": "random"})
+    if not isinstance(init, dict):
+        raise ConfigError(f"init: expected a table, got {init!r}")
+    method = init.get("method", "random")
+    if method not in INIT_METHODS:
+        raise ConfigError(f"init.method: must be one of {sorted(INIT_METHODS)}, got {method!r}")
+    init_options = {k: v for k, v in init.items() if k != "method"}
+    unknown = set(init_options) - INIT_METHODS[method]
+    if unknown:
+        raise ConfigError(f"init: unknown key(s) {sorted(unknown)} for method '{method}'; allowed "
+                          f"{sorted(INIT_METHODS[method])}")
+    if method == "file":
+        if "path" not in init_options or not isinstance(init_options["path"], str):
+            raise ConfigError("init.path: required for method 'file' (a file name)")
+        path = init_options["path"]
+        if source is not None and not os.path.isabs(path):
+            path = os.path.join(os.path.dirname(os.path.abspath(source)), path)
+        if not os.path.exists(path):
+            raise ConfigError(f"init.path: no such file {path!r}")
+        init_options["path"] = path
+    if method == "layered":
+        layers = init_options.get("layers")
+        if (not isinstance(layers, list) or len(layers) != 3
+                or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in layers)):
+            raise ConfigError(f"init.layers: expected three integers >= 1 [nv, nh, nw], got {layers!r}")
+    if "max_attempts" in init_options:
+        init_options["max_attempts"] = _int("init.max_attempts", init_options["max_attempts"], low=1)
+    if "spacing" in init_options:
+        init_options["spacing"] = _number("init.spacing", init_options["spacing"], low=0.0, strict=True)
+
+    protocols = data.get("protocol", [{"kind": "pour"}])
+    if not isinstance(protocols, list) or not protocols:
+        raise ConfigError("protocol: expected a non-empty list of [[protocol]] tables")
+    specs = [_check_protocol(i, entry) for i, entry in enumerate(protocols)]
+    for i, spec in enumerate(specs):
+        if spec.kind == "pour" and (not scene.has_gravity or not scene.has_floor):
+            raise ConfigError(f"protocol[{i}].kind: 'pour' needs gravity = true and a floor "
+                              "(periodic z = false)")
+    return RunSpec(scene=scene, init=InitSpec(method, init_options), protocols=specs, seed=seed,
+                   replicas=replicas, source=source)
+
+
+def load_scene_file(path) -> RunSpec:
+    """Read and validate a TOML scene file."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise ConfigError(f"scene file: no such file {path!r}")
+    try:
+        with open(path, "rb") as handle:
+            data = tomllib.load(handle)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"scene file {path!r}: not valid TOML ({exc})") from None
+    return parse_config(data, source=path)
