@@ -288,9 +288,11 @@ def layered(scene, key, layers: Sequence[int], *, max_attempts: Optional[int] = 
         raise InsertionError(f"init.layers: the first {nbig} spheres must have the largest diameter {d_big:g}")
     box = np.asarray(scene.box, dtype=np.float64)
     r = 0.5 * d_big
-    if nh * d_big > box[0] + 1e-12 or nw * d_big > box[1] + 1e-12:
-        raise InsertionError(f"init.layers: {nh} x {nw} large spheres of d = {d_big:g} do not fit on the "
-                             f"{box[0]:g} x {box[1]:g} floor")
+    # Exact test on the stored (float32) values: 5 spheres of d = fl32(0.6) do NOT fit in 3.0,
+    # they would overlap their periodic images by 1e-7 d.
+    if nh * d_big > box[0] or nw * d_big > box[1]:
+        raise InsertionError(f"init.layers: {nh} x {nw} large spheres of d = {d_big:.9g} need a floor of "
+                             f"{nh * d_big:.9g} x {nw * d_big:.9g}; the floor is {box[0]:g} x {box[1]:g}")
     i, j, k = np.meshgrid(np.arange(nv), np.arange(nh), np.arange(nw), indexing="ij")
     big = np.stack([r + d_big * j.ravel(), r + d_big * k.ravel(), r + d_big * i.ravel()], axis=1)
     return random_insertion(scene, key, fixed=big, z_low=nv * d_big, max_attempts=max_attempts)

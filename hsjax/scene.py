@@ -155,7 +155,7 @@ class Scene:
             dtype: ``"float32"`` (default) or ``"float64"`` (needs ``jax_enable_x64``).
             strategy: ``"sequential"`` (the thesis's sphere-by-sphere sweep) or ``"checkerboard"``.
             neighbour_skin: Verlet skin [length], > ``2 sqrt(3) delta``; default
-                ``2 sqrt(3) delta + 0.3 d_max``, reduced to fit small periodic boxes.
+                ``2 sqrt(3) delta + 0.3 d_max``.
 
         Raises:
             SceneError: naming the offending field and its valid range.
@@ -248,26 +248,15 @@ class Scene:
             if box[axis] < d_max:
                 _fail("box", f"L{name} = {box[axis]:g} is narrower than the largest sphere (d = {d_max:g})")
 
-        # The Verlet list must stay valid over a whole sweep: 2 * (drift) + 2 sqrt(3) delta <= skin,
-        # and minimum image needs every periodic side >= 2 * (d_max + skin).
+        # The Verlet list must stay valid over a whole sweep: 2 * (drift) + 2 sqrt(3) delta <= skin.
+        # No box-size condition is needed beyond L >= d_max: the minimum-image distance is a metric
+        # on the torus, so the Verlet argument holds for any periodic side, and the closest image
+        # is the one that can overlap.
         minimum_skin = 2.0 * SQRT3 * delta
-        periodic_sides = [box[a] for a in range(3) if periodic[a]]
         if neighbour_skin is None:
             skin = minimum_skin + 0.3 * d_max
-            if periodic_sides:
-                fit = 0.5 * min(periodic_sides) - d_max
-                skin = min(skin, 0.999 * fit)
-            if skin <= 1.02 * minimum_skin:
-                smallest = min(periodic_sides) if periodic_sides else float("nan")
-                _fail("max_move", f"too large for this box: a periodic side of {smallest:g} needs "
-                      f"2 * (d_max + 2 sqrt(3) max_move) < L, i.e. max_move < "
-                      f"{(0.5 * smallest - d_max) / (1.02 * 2 * SQRT3):g}; got {delta:g}")
         else:
             skin = _finite_number("neighbour_skin", neighbour_skin, low=minimum_skin, low_inclusive=False)
-            for axis in range(3):
-                if periodic[axis] and box[axis] < 2.0 * (d_max + skin):
-                    _fail("neighbour_skin", f"with L{'xyz'[axis]} = {box[axis]:g} the skin must be < "
-                          f"{0.5 * box[axis] - d_max:g} (minimum image), got {skin:g}")
 
         if dtype not in DTYPES:
             _fail("dtype", f"must be one of {DTYPES}, got {dtype!r}")
@@ -373,6 +362,8 @@ class Scene:
             spec.pop("masses", None)
         if "max_move" in changes and "neighbour_skin" not in changes:
             spec.pop("neighbour_skin")
+        if "temperature" in changes and "thermal" not in changes:
+            spec.pop("thermal")
         n = spec.pop("n")
         box = spec.pop("box")
         return Scene.create(n, box, **spec)
