@@ -537,7 +537,8 @@ def checkerboard_sweep(scene, cell_capacity, member_keys, state, params, diamete
 
 
 # ----------------------------------------------------------------------------- neighbour upkeep
-def maybe_rebuild(scene, spec: nbr_lib.NeighbourSpec, state: PackingState, params: SweepParams):
+def maybe_rebuild(scene, spec: nbr_lib.NeighbourSpec, state: PackingState, params: SweepParams,
+                  diameters=None):
     """Rebuild every member's Verlet list if any member needs it (one scalar ``lax.cond``).
 
     Rebuilding all members together keeps the predicate a scalar, so the ``cond`` really skips
@@ -547,8 +548,12 @@ def maybe_rebuild(scene, spec: nbr_lib.NeighbourSpec, state: PackingState, param
                                                         s.active, m))(state, params.max_move)
     need = jnp.any(need)
 
+    if diameters is None:
+        diameters = jnp.broadcast_to(scene.diameters, state.active.shape)
+
     def rebuild(st):
-        neighbours, error = jax.vmap(lambda p, a: nbr_lib.build(scene, p, a, spec))(st.positions, st.active)
+        neighbours, error = jax.vmap(lambda p, a, d: nbr_lib.build(scene, p, a, spec, d))(
+            st.positions, st.active, diameters)
         return st._replace(neighbours=neighbours, reference_positions=st.positions, error=st.error | error)
 
     state = jax.lax.cond(need, rebuild, lambda st: st, state)
@@ -558,7 +563,7 @@ def maybe_rebuild(scene, spec: nbr_lib.NeighbourSpec, state: PackingState, param
 def ensemble_sweep(scene, spec, order_key, member_keys, state, params, diameters, weights, *,
                    cell_capacity: int = 0, independent_orders: bool = False):
     """Rebuild the lists if needed, then one sweep of every member with the scene's strategy."""
-    state, rebuilt = maybe_rebuild(scene, spec, state, params)
+    state, rebuilt = maybe_rebuild(scene, spec, state, params, diameters)
     if scene.strategy == "checkerboard":
         return checkerboard_sweep(scene, cell_capacity, member_keys, state, params, diameters, weights,
                                   rebuilt)
@@ -573,7 +578,8 @@ def ensemble_sweep(scene, spec, order_key, member_keys, state, params, diameters
 
 
 # ----------------------------------------------------------------------------- init / single packing
-def ensemble_init(scene, positions, active=None, spec: Optional[nbr_lib.NeighbourSpec] = None):
+def ensemble_init(scene, positions, active=None, spec: Optional[nbr_lib.NeighbourSpec] = None,
+                  diameters=None):
     """Batched initial state from (B, N, 3) positions (host side: allocates the capacities).
 
     Returns:
@@ -588,11 +594,12 @@ def ensemble_init(scene, positions, active=None, spec: Optional[nbr_lib.Neighbou
         act = jnp.ones((batch, scene.num_spheres), bool)
     else:
         act = jnp.broadcast_to(jnp.asarray(active, bool), (batch, scene.num_spheres))
+    diam = jnp.broadcast_to(jnp.asarray(scene.diameters if diameters is None else diameters, dtype),
+                            (batch, scene.num_spheres))
     if spec is None:
-        spec = nbr_lib.allocate(scene, np.asarray(pos), np.asarray(act))
-    neighbours, error = jax.jit(
-        jax.vmap(lambda p, a: nbr_lib.build(scene, p, a, spec)), static_argnums=()
-    )(pos, act)
+        spec = nbr_lib.allocate(scene, np.asarray(pos), np.asarray(act), diameters=np.asarray(diam))
+    neighbours, error = jax.jit(jax.vmap(lambda p, a, d: nbr_lib.build(scene, p, a, spec, d)))(
+        pos, act, diam)
     state = PackingState(
         positions=pos,
         active=act,

@@ -76,7 +76,8 @@ def _grid_for(scene) -> Tuple[Tuple[int, int, int], Tuple[float, float, float]]:
     return tuple(grid), tuple(side)
 
 
-def allocate(scene, positions, active=None, *, margin: float = 1.3, minimum_density: float = 0.64) -> NeighbourSpec:
+def allocate(scene, positions, active=None, *, margin: float = 1.3, minimum_density: float = 0.64,
+             diameters=None) -> NeighbourSpec:
     """Choose static capacities on the host from one (or a batch of) configuration(s).
 
     ``K`` is the larger of the observed maximum times ``margin`` and the count expected at packing
@@ -96,11 +97,13 @@ def allocate(scene, positions, active=None, *, margin: float = 1.3, minimum_dens
     else:
         act = np.broadcast_to(np.asarray(active, dtype=bool), pos.shape[:2])
     grid, side = _grid_for(scene)
-    diam = np.asarray(scene.diameters, dtype=np.float64)
+    diam_all = np.broadcast_to(np.asarray(scene.diameters if diameters is None else diameters,
+                                          dtype=np.float64), pos.shape[:2])
+    diam = diam_all[act] if act.any() else diam_all.ravel()
     skin = scene.neighbour_skin
     counts_max, cell_max = 1, 1
     for b in range(pos.shape[0]):
-        counts, cell_counts = _host_counts(pos[b], act[b], diam, np.asarray(scene.box, np.float64),
+        counts, cell_counts = _host_counts(pos[b], act[b], diam_all[b], np.asarray(scene.box, np.float64),
                                            scene.periodic, skin, grid, side)
         counts_max = max(counts_max, int(counts.max(initial=0)))
         cell_max = max(cell_max, int(cell_counts.max(initial=0)))
@@ -203,11 +206,11 @@ def _group_shape(n):
     return (int(math.ceil(n / groups)), groups)
 
 
-def build_brute_force(scene, positions, active, capacity: int):
+def build_brute_force(scene, positions, active, capacity: int, diameters=None):
     """O(N^2) reference build. Returns ``(neighbours (N, K) int32, error int32)``."""
     n = scene.num_spheres
     side, inverse_side = space.periodic_sides(scene.box, scene.periodic, positions.dtype)
-    diam = scene.diameters.astype(positions.dtype)
+    diam = (scene.diameters if diameters is None else diameters).astype(positions.dtype)
     skin = jnp.asarray(scene.neighbour_skin, positions.dtype)
 
     def row(i):
@@ -226,7 +229,7 @@ def build_brute_force(scene, positions, active, capacity: int):
     return neighbours, error
 
 
-def build(scene, positions, active, spec: NeighbourSpec):
+def build(scene, positions, active, spec: NeighbourSpec, diameters=None):
     """Build the Verlet list of one packing (jittable; ``spec`` is static).
 
     Args:
@@ -234,12 +237,13 @@ def build(scene, positions, active, spec: NeighbourSpec):
         positions: (N, 3) [length].
         active: (N,) bool; inactive spheres neither have nor appear as neighbours.
         spec: static :class:`NeighbourSpec`.
+        diameters: optional (N,) per-member diameters (padded size scans); default the scene's.
 
     Returns:
         ``(neighbours (N, K) int32 with padding N, error int32 bitmask)``.
     """
     if spec.cell_capacity == 0:
-        return build_brute_force(scene, positions, active, spec.capacity)
+        return build_brute_force(scene, positions, active, spec.capacity, diameters)
     n = scene.num_spheres
     dtype = positions.dtype
     grid = spec.grid
@@ -270,7 +274,7 @@ def build(scene, positions, active, spec: NeighbourSpec):
             for dz in ((-1, 0, 1) if grid[2] >= 3 else (0,)):
                 offsets.append((dx, dy, dz))
     offsets = jnp.asarray(offsets, jnp.int32)  # (M, 3)
-    diam = scene.diameters.astype(dtype)
+    diam = (scene.diameters if diameters is None else diameters).astype(dtype)
     skin = jnp.asarray(scene.neighbour_skin, dtype)
     positions_pad = jnp.concatenate([positions, jnp.zeros((1, 3), dtype)])
     diam_pad = jnp.concatenate([diam, jnp.zeros((1,), dtype)])

@@ -112,8 +112,8 @@ def make_ensemble(scene, positions, *, seed=0, active=None, order_key=None, memb
         mkeys = jnp.asarray(member_keys)
         if mkeys.ndim == 0:
             mkeys = mkeys[None]
-    state, spec = mp.ensemble_init(scene, pos, active)
     d, w = mp.member_arrays(scene, batch, diameters, masses)
+    state, spec = mp.ensemble_init(scene, pos, active, diameters=d)
     capacity = mp.checkerboard_capacity(scene, pos) if scene.strategy == "checkerboard" else 0
     return Ensemble(scene=scene, state=state, spec=spec, cell_capacity=capacity, order_key=okey,
                     member_keys=mkeys, diameters=d, weights=w, independent_orders=independent_orders)
@@ -229,8 +229,8 @@ def _regrow(ens: Ensemble, error: int) -> Ensemble:
     if error & ERROR_CELL_OVERFLOW and ens.scene.strategy == "checkerboard":
         cell_capacity = min(n, int(math.ceil(cell_capacity * 1.5)) + 1)
     state = ens.state
-    neighbours, build_error = jax.jit(jax.vmap(lambda p, a: nbr_lib.build(ens.scene, p, a, spec)))(
-        state.positions, state.active)
+    neighbours, build_error = jax.jit(jax.vmap(lambda p, a, d: nbr_lib.build(ens.scene, p, a, spec, d)))(
+        state.positions, state.active, ens.diameters)
     state = state._replace(neighbours=neighbours, reference_positions=state.positions,
                            error=(state.error & ~OVERFLOW_BITS) | build_error)
     return dataclasses.replace(ens, state=state, spec=spec, cell_capacity=cell_capacity)
