@@ -60,10 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
     pour.add_argument("--temperature", type=_nonnegative_float("--temperature"), default=0.0)
     pour.add_argument("--replicas", type=_positive_int("--replicas"), default=1)
     pour.add_argument("--seed", type=int, default=0)
-    pour.add_argument("--max-sweeps", type=_positive_int("--max-sweeps"), default=20000)
+    pour.add_argument("--max-sweeps", type=_positive_int("--max-sweeps"), default=40000)
     pour.add_argument("--criterion", choices=("plateau", "thesis"), default="plateau")
     pour.add_argument("--window", type=_positive_int("--window"), default=500)
-    pour.add_argument("--tolerance", type=_nonnegative_float("--tolerance"), default=1e-3,
+    pour.add_argument("--tolerance", type=_nonnegative_float("--tolerance"), default=2e-3,
                       help="plateau: allowed mean drop per sphere per window [d]")
     pour.add_argument("--eps", type=_nonnegative_float("--eps"), default=1e-6,
                       help="thesis criterion tolerance on the running-mean ratio")
