@@ -39,7 +39,7 @@ HOOMD_ONE_CORE = 2.0e6
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
-def settled_bed(path, sweeps=3000):
+def settled_bed(path, sweeps=20000):
     """A settled thesis bed (cached): random insertion, then `sweeps` athermal sweeps."""
     if os.path.exists(path):
         return np.load(path)

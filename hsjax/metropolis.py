@@ -539,25 +539,32 @@ def checkerboard_sweep(scene, cell_capacity, member_keys, state, params, diamete
 # ----------------------------------------------------------------------------- neighbour upkeep
 def maybe_rebuild(scene, spec: nbr_lib.NeighbourSpec, state: PackingState, params: SweepParams,
                   diameters=None):
-    """Rebuild every member's Verlet list if any member needs it (one scalar ``lax.cond``).
+    """Rebuild the Verlet list of each member that needs it, before a sweep.
 
-    Rebuilding all members together keeps the predicate a scalar, so the ``cond`` really skips
-    the work; a rebuild never changes any trajectory (the list is a pure accelerator).
+    A ``lax.cond`` whose predicate is batched runs both branches (it becomes a select), so the
+    members are visited by a ``lax.scan`` with a scalar ``cond`` each: only members whose list may
+    miss a contact pay for a build. The whole scan sits behind one more scalar ``cond`` on "any
+    member", so sweeps without rebuilds pay nothing. Rebuilding never changes a trajectory.
     """
     need = jax.vmap(lambda s, m: nbr_lib.needs_rebuild(scene, s.positions, s.reference_positions,
                                                         s.active, m))(state, params.max_move)
-    need = jnp.any(need)
-
     if diameters is None:
         diameters = jnp.broadcast_to(scene.diameters, state.active.shape)
 
-    def rebuild(st):
-        neighbours, error = jax.vmap(lambda p, a, d: nbr_lib.build(scene, p, a, spec, d))(
-            st.positions, st.active, diameters)
+    def rebuild_one(member):
+        st, d = member
+        neighbours, error = nbr_lib.build(scene, st.positions, st.active, spec, d)
         return st._replace(neighbours=neighbours, reference_positions=st.positions, error=st.error | error)
 
-    state = jax.lax.cond(need, rebuild, lambda st: st, state)
-    return state, jnp.broadcast_to(need, state.sweep.shape)
+    def visit(carry, member):
+        st, d, flag = member
+        return carry, jax.lax.cond(flag, rebuild_one, lambda m: m[0], (st, d))
+
+    def rebuild_some(st):
+        return jax.lax.scan(visit, None, (st, diameters, need))[1]
+
+    state = jax.lax.cond(jnp.any(need), rebuild_some, lambda st: st, state)
+    return state, need
 
 
 def ensemble_sweep(scene, spec, order_key, member_keys, state, params, diameters, weights, *,

@@ -214,8 +214,11 @@ def build_brute_force(scene, positions, active, capacity: int, diameters=None):
     skin = jnp.asarray(scene.neighbour_skin, positions.dtype)
 
     def row(i):
-        dr = space.minimum_image_kernel(positions - positions[i], side, inverse_side)
-        r2 = jnp.sum(dr * dr, axis=-1)
+        r2 = jnp.zeros((n,), positions.dtype)
+        for axis in range(3):  # one axis at a time (see build)
+            delta = positions[:, axis] - positions[i, axis]
+            delta = delta - side[axis] * jnp.round(delta * inverse_side[axis])
+            r2 = r2 + delta * delta
         cut = _pair_cutoff(scene, diam[i], diam, skin)
         mask = (r2 < cut * cut) & active & active[i] & (jnp.arange(n) != i)
         groups = _group_shape(n)
@@ -279,6 +282,7 @@ def build(scene, positions, active, spec: NeighbourSpec, diameters=None):
     positions_pad = jnp.concatenate([positions, jnp.zeros((1, 3), dtype)])
     diam_pad = jnp.concatenate([diam, jnp.zeros((1,), dtype)])
     active_pad = jnp.concatenate([active, jnp.zeros((1,), bool)])
+    coordinate_pad = [positions_pad[:, axis] for axis in range(3)]
 
     def row(i):
         c = coords[i] + offsets  # (M, 3) neighbour cells
@@ -286,8 +290,13 @@ def build(scene, positions, active, spec: NeighbourSpec, diameters=None):
         inside = jnp.all((c >= 0) & (c < grid_arr), axis=1)
         ids = jnp.where(inside, (c[:, 0] * grid[1] + c[:, 1]) * grid[2] + c[:, 2], num_cells)
         cand = table[ids]  # (M, cap)
-        dr = space.minimum_image_kernel(positions_pad[cand] - positions[i], side, inverse_side)
-        r2 = jnp.sum(dr * dr, axis=-1)
+        # One axis at a time from 1-D coordinate arrays: about 4x faster on CPU than gathering
+        # (M, cap, 3) rows and reducing over the last axis.
+        r2 = jnp.zeros(cand.shape, dtype)
+        for axis in range(3):
+            delta = coordinate_pad[axis][cand] - positions[i, axis]
+            delta = delta - side[axis] * jnp.round(delta * inverse_side[axis])
+            r2 = r2 + delta * delta
         cut = 0.5 * (diam[i] + diam_pad[cand]) + skin
         mask = active_pad[cand] & (cand != i) & (r2 < cut * cut) & active[i]
         return _compact(mask, cand, spec.capacity, n)
