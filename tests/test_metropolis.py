@@ -8,6 +8,12 @@ from hsjax.scene import Scene, thesis_scene
 from hsjax.state import default_params
 
 
+# Tests share a few scene configurations (same statics, shapes, ensemble sizes and chunk length)
+# so that the compiled chunk is reused: compilation, not sampling, dominates their time.
+HOT = dict(n=120, temperature=0.2)
+CHUNK = 10
+
+
 def _batched_params(scene, batch=1, **changes):
     params = default_params(scene)._replace(**{k: jnp.asarray(v) for k, v in changes.items()})
     return jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (batch,) + jnp.shape(v)), params)
@@ -84,10 +90,10 @@ def test_floor_contact_exact():
 
 @pytest.mark.parametrize("temperature, thermal", [(0.0, False), (1e-12, True), (0.0, True)])
 def test_cold_never_accepts_uphill(temperature, thermal):
-    scene = thesis_scene(n=200, temperature=temperature, thermal=thermal)
+    scene = thesis_scene(n=120, temperature=temperature, thermal=thermal)
     pos = initial.random_insertion(scene, 1)
     ens = run.make_ensemble(scene, pos[None], seed=2)
-    res = run.run_sweeps(ens, 40, chunk=20)
+    res = run.run_sweeps(ens, 40, chunk=CHUNK)
     energy = res.infos["potential_energy"][:, 0]
     assert np.all(np.diff(energy) <= 0)
     assert res.infos["accepted"].sum() > 0
@@ -102,14 +108,14 @@ def test_hot_accepts_almost_everything_in_a_dilute_gas():
 
 
 def test_batch_equals_vmapped_single_and_member_alone():
-    scene = thesis_scene(n=150, temperature=0.2)
+    scene = thesis_scene(**HOT)
     starts = np.stack([initial.random_insertion(scene, s) for s in range(4)])
     ens = run.make_ensemble(scene, starts, seed=9)
-    batch = run.run_sweeps(ens, 30, chunk=10).ensemble.state.positions
+    batch = run.run_sweeps(ens, 30, chunk=CHUNK).ensemble.state.positions
     for b in (0, 3):
         alone = run.make_ensemble(scene, starts[b:b + 1], order_key=ens.order_key,
                                   member_keys=ens.member_keys[b:b + 1])
-        single = run.run_sweeps(alone, 30, chunk=10).ensemble.state.positions
+        single = run.run_sweeps(alone, 30, chunk=CHUNK).ensemble.state.positions
         assert np.array_equal(np.asarray(single[0]), np.asarray(batch[b]))
     # vmap of the one-member kernel over members == the batch-minor ensemble kernel, one sweep
     params = _batched_params(scene, 4)
@@ -127,22 +133,22 @@ def test_batch_equals_vmapped_single_and_member_alone():
 
 
 def test_same_seed_same_result_different_seed_different():
-    scene = thesis_scene(n=120)
+    scene = thesis_scene(**HOT)
     start = initial.random_insertion(scene, 0)[None]
-    a = run.run_sweeps(run.make_ensemble(scene, start, seed=1), 20, chunk=10).ensemble.state.positions
-    b = run.run_sweeps(run.make_ensemble(scene, start, seed=1), 20, chunk=10).ensemble.state.positions
-    c = run.run_sweeps(run.make_ensemble(scene, start, seed=2), 20, chunk=10).ensemble.state.positions
+    a = run.run_sweeps(run.make_ensemble(scene, start, seed=1), 20, chunk=CHUNK).ensemble.state.positions
+    b = run.run_sweeps(run.make_ensemble(scene, start, seed=1), 20, chunk=CHUNK).ensemble.state.positions
+    c = run.run_sweeps(run.make_ensemble(scene, start, seed=2), 20, chunk=CHUNK).ensemble.state.positions
     assert np.array_equal(np.asarray(a), np.asarray(b))
     assert not np.array_equal(np.asarray(a), np.asarray(c))
 
 
 def test_independent_orders_option_differs_but_is_valid():
-    scene = thesis_scene(n=120)
-    starts = np.stack([initial.random_insertion(scene, s) for s in range(2)])
+    scene = thesis_scene(**HOT)
+    starts = np.stack([initial.random_insertion(scene, s) for s in range(4)])
     shared = run.make_ensemble(scene, starts, seed=4)
     indep = run.make_ensemble(scene, starts, seed=4, independent_orders=True)
-    a = np.asarray(run.run_sweeps(shared, 10, chunk=10).ensemble.state.positions)
-    b = np.asarray(run.run_sweeps(indep, 10, chunk=10).ensemble.state.positions)
+    a = np.asarray(run.run_sweeps(shared, 10, chunk=CHUNK).ensemble.state.positions)
+    b = np.asarray(run.run_sweeps(indep, 10, chunk=CHUNK).ensemble.state.positions)
     assert not np.array_equal(a, b)
     for member in b:
         assert initial.check_configuration(scene, member)["overlaps"] == 0
@@ -151,14 +157,14 @@ def test_independent_orders_option_differs_but_is_valid():
 @pytest.mark.parametrize("strategy", ["sequential", "checkerboard"])
 def test_no_overlaps_and_inside_after_runs(strategy):
     cases = [
-        thesis_scene(n=300, strategy=strategy, temperature=0.3),
+        thesis_scene(n=120, strategy=strategy, temperature=0.3),
         Scene.create(200, (3.0, 3.0, 4.0), diameters=np.r_[np.full(20, 0.6), np.full(180, 0.3)],
                      periodic=(False, True, False), ceiling=3.5, temperature=0.5, strategy=strategy,
                      max_move=0.1),
     ]
     for scene in cases:
-        starts = np.stack([initial.random_insertion(scene, s) for s in range(2)])
-        res = run.run_sweeps(run.make_ensemble(scene, starts, seed=3), 60, chunk=30)
+        starts = np.stack([initial.random_insertion(scene, s) for s in range(4)])
+        res = run.run_sweeps(run.make_ensemble(scene, starts, seed=3), 60, chunk=CHUNK)
         assert res.infos["accepted"].sum() > 0
         assert np.all(res.infos["accepted"] <= res.infos["attempted"])
         for member in np.asarray(res.ensemble.state.positions):

@@ -6,10 +6,10 @@ from hsjax.scene import thesis_scene
 
 
 def test_forced_overflow_reallocates_and_gives_identical_physics():
-    scene = thesis_scene(n=200, temperature=0.1)
+    scene = thesis_scene(n=120, temperature=0.2)  # the statics of test_metropolis.HOT: cached compile
     start = initial.random_insertion(scene, 5)[None]
     ample = run.make_ensemble(scene, start, seed=2)
-    reference = run.run_sweeps(ample, 40, chunk=20)
+    reference = run.run_sweeps(ample, 40, chunk=10)
     tight = run.make_ensemble(scene, start, seed=2)
     small = tight.spec._replace(capacity=4)
     import jax
@@ -18,7 +18,7 @@ def test_forced_overflow_reallocates_and_gives_identical_physics():
 
     state, _ = mp.ensemble_init(scene, start, spec=small)
     tight.state, tight.spec = state, small
-    result = run.run_sweeps(tight, 40, chunk=20)
+    result = run.run_sweeps(tight, 40, chunk=10)
     assert result.reruns >= 1
     assert result.ensemble.spec.capacity > 4
     assert np.array_equal(np.asarray(result.ensemble.state.positions),
@@ -28,12 +28,12 @@ def test_forced_overflow_reallocates_and_gives_identical_physics():
 
 
 def test_trace_records_and_counts():
-    scene = thesis_scene(n=150)
+    scene = thesis_scene(n=120)
     ens = run.make_ensemble(scene, initial.random_insertion(scene, 1)[None])
     res = run.run_sweeps(ens, 25, chunk=10)  # not a multiple of the chunk: surplus is frozen
     assert res.sweeps == 25 and res.infos["accepted"].shape == (25, 1)
     assert int(res.ensemble.state.sweep[0]) == 30  # the frozen surplus still advances the counter
-    assert res.trial_moves == 25 * 150
+    assert res.trial_moves == 25 * 120
     assert np.all(res.infos["z_min"] >= 0.15 - 1e-6) and np.all(res.infos["z_max"] >= res.infos["z_min"])
 
 
@@ -70,9 +70,9 @@ def test_pour_rejects_scene_without_gravity():
 
 
 def test_sample_collects_configurations():
-    scene = thesis_scene(n=100, temperature=0.5)
+    scene = thesis_scene(n=120, temperature=0.5)
     ens = run.make_ensemble(scene, initial.random_insertion(scene, 3)[None])
     res, samples, sweeps = protocols.sample(ens, 30, equilibrate=10, every=10)
-    assert samples.shape == (1, 3, 100, 3)
+    assert samples.shape == (1, 3, 120, 3)
     assert sweeps.tolist() == [20, 30, 40]
     assert not np.array_equal(samples[0, 0], samples[0, 2])
