@@ -64,13 +64,50 @@ def measure(scene, starts, sweeps, repeats, chunk):
     return statistics.median(rates), acceptance, rebuilds, ens.spec.capacity
 
 
+def switches(args):
+    """Speed of each compile-time switch, as ratios within one run (B = 16, settled thesis bed)."""
+    bed = settled_bed(os.path.join(HERE, "results", "thesis_settled_bed.npy"))
+    small = np.where(np.arange(1000) % 2 == 0, 0.3, 0.297)  # polydisperse, still overlap-free
+    variants = [
+        ("baseline: gravity, athermal, monodisperse, no walls", {}),
+        ("thermal (T* = 0.01): acceptance randomness", dict(temperature=0.01)),
+        ("no gravity", dict(gravity=False)),
+        ("polydisperse contact table", dict(diameter=None, diameters=small)),
+        ("side walls in x (not periodic)", dict(periodic=(False, True, False))),
+        ("ceiling at z = 5", dict(ceiling=5.0)),
+    ]
+    batch = 16
+    starts = np.repeat(bed[None], batch, axis=0)
+    base_rate = None
+    print(f"{'switch':55s} {'trial/s':>10s} {'ratio':>6s}")
+    for label, changes in variants:
+        scene = thesis_scene(**changes)
+        st = starts
+        if not scene.periodic[0]:
+            # keep the bed legal against the new walls: drop spheres... instead clamp into (r, L - r)
+            st = starts.copy()
+            st[..., 0] = np.clip(st[..., 0], 0.15, 3.0 - 0.15)
+            report = initial.check_configuration(scene, st[0])
+            if report["overlaps"]:
+                print(f"{label:55s} skipped (clamping made {report['overlaps']} overlaps)")
+                continue
+        rate, _, _, _ = measure(scene, st, args.sweeps, args.repeats, chunk=min(args.sweeps, 100))
+        base_rate = base_rate or rate
+        print(f"{label:55s} {rate:10.3g} {rate / base_rate:6.2f}", flush=True)
+    return 0
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--sweeps", type=int, default=200)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--out", default=os.path.join(HERE, "results", "bench_sampler.csv"))
+    parser.add_argument("--switches", action="store_true",
+                        help="only the cost of each compile-time switch (B = 16, settled bed)")
     args = parser.parse_args(argv)
+    if args.switches:
+        return switches(args)
 
     bed = settled_bed(os.path.join(HERE, "results", "thesis_settled_bed.npy"))
     gas = initial.random_insertion(thesis_scene(), 1)
