@@ -1,7 +1,12 @@
 """The ``hsjax`` command line.
 
     hsjax pour [options]                  pour the thesis's default scene until it settles
+    hsjax shake [options]                 pour, then shake it (10 cycles, lift d/6) like the thesis
+    hsjax anneal [options]                the thesis's anneal (N = 64, d = 0.75, staged T*), or a
+                                          batch of schedules: --schedules S1 S2 ... --replicas R
+    hsjax scan [options]                  the thesis's system-size study in one batched ensemble
     hsjax run SCENE.toml --out DIR        run any scene file (see hsjax.config)
+    hsjax run --resume DIR                continue a checkpointed run (any of the above)
     hsjax analyze DIR                     analyse a run folder (see hsjax.analysis)
 
 Every input error is reported as one line ``hsjax: error: ...`` naming the parameter and its valid
@@ -45,6 +50,69 @@ def _nonnegative_float(name):
     return parse
 
 
+def _positive_float(name):
+    def parse(text):
+        value = _nonnegative_float(name)(text)
+        if value == 0:
+            raise argparse.ArgumentTypeError(f"{name}: must be > 0, got {text}")
+        return value
+
+    return parse
+
+
+def _nonnegative_int(name):
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: expected an integer >= 0, got {text!r}") from None
+        if value < 0:
+            raise argparse.ArgumentTypeError(f"{name}: must be >= 0, got {value}")
+        return value
+
+    return parse
+
+
+DEFAULT_CHECKPOINT_EVERY = 10000
+
+
+def _add_scene_args(parser, *, n, diameter, box, temperature=True):
+    parser.add_argument("--n", type=_positive_int("--n"), default=n, help="number of spheres")
+    parser.add_argument("--diameter", type=_nonnegative_float("--diameter"), default=diameter)
+    parser.add_argument("--box", type=_nonnegative_float("--box"), nargs=3, default=list(box),
+                        metavar=("LX", "LY", "H"))
+    parser.add_argument("--max-move", type=_nonnegative_float("--max-move"), default=None,
+                        help="trial half-side delta (default d/6)")
+    if temperature:
+        parser.add_argument("--temperature", type=_nonnegative_float("--temperature"), default=0.0)
+    parser.add_argument("--replicas", type=_positive_int("--replicas"), default=1)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--strategy", choices=("sequential", "checkerboard"), default="sequential")
+    parser.add_argument("--dtype", choices=("float32", "float64"), default="float32")
+
+
+def _add_pour_args(parser, max_sweeps=20000):
+    parser.add_argument("--max-sweeps", type=_positive_int("--max-sweeps"), default=max_sweeps,
+                        help="pour pass cap")
+    parser.add_argument("--criterion", choices=("plateau", "thesis"), default="plateau")
+    parser.add_argument("--window", type=_positive_int("--window"), default=500)
+    parser.add_argument("--tolerance", type=_nonnegative_float("--tolerance"), default=1e-3,
+                        help="plateau: allowed mean drop per sphere per window [d]")
+    parser.add_argument("--eps", type=_nonnegative_float("--eps"), default=1e-6,
+                        help="thesis criterion tolerance on the running-mean ratio")
+
+
+def _add_outputs(parser):
+    parser.add_argument("--out", default=None, help="write final.npz, trace.csv, summary.json, GSD and "
+                        "XYZ files here")
+    parser.add_argument("--checkpoint-every", type=_nonnegative_int("--checkpoint-every"),
+                        default=DEFAULT_CHECKPOINT_EVERY,
+                        help="checkpoint every this many sweeps (with --out; 0: never); continue with "
+                        "hsjax run --resume OUT")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    parser.add_argument("--no-progress", action="store_true")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hsjax", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -69,14 +137,66 @@ def build_parser() -> argparse.ArgumentParser:
                       help="thesis criterion tolerance on the running-mean ratio")
     pour.add_argument("--strategy", choices=("sequential", "checkerboard"), default="sequential")
     pour.add_argument("--dtype", choices=("float32", "float64"), default="float32")
-    pour.add_argument("--out", default=None, help="write final.npz, trace.csv, summary.json here")
-    pour.add_argument("--json", action="store_true", help="print the summary as JSON")
-    pour.add_argument("--no-progress", action="store_true")
+    _add_outputs(pour)
 
-    run = sub.add_parser("run", help="run a scene file (TOML)")
-    run.add_argument("scene", help="scene file (TOML)")
-    run.add_argument("--out", required=True, help="output folder")
+    shake = sub.add_parser("shake", help="pour the thesis's scene, then shake it: every cycle lifts all "
+                           "spheres by the amplitude and resettles them (thesis: 10 cycles, d/6)")
+    _add_scene_args(shake, n=1000, diameter=0.3, box=(3.0, 3.0, 5.0))
+    shake.add_argument("--cycles", type=_positive_int("--cycles"), default=10)
+    shake.add_argument("--amplitude", type=_positive_float("--amplitude"), default=1.0 / 6.0,
+                       help="lift per cycle in diameters (default 1/6; the thesis used 1/6 to 1/3)")
+    shake.add_argument("--passes", type=_positive_int("--passes"), default=None,
+                       help="a fixed number of passes per cycle (default: settle each member by the "
+                       "pour criterion, at most --cycle-max-sweeps)")
+    shake.add_argument("--cycle-max-sweeps", type=_positive_int("--cycle-max-sweeps"), default=40000,
+                       help="pass cap per cycle (thesis: 40,000)")
+    shake.add_argument("--until-stalled", action="store_true",
+                       help="stop a member once its bulk packing fraction stops rising")
+    shake.add_argument("--patience", type=_positive_int("--patience"), default=1)
+    shake.add_argument("--from", dest="start_file", default=None,
+                       help="start from this packing (final.npz / .xyz / text) instead of pouring")
+    _add_pour_args(shake)
+    _add_outputs(shake)
+
+    anneal = sub.add_parser("anneal", help="anneal along temperature schedules (default the thesis's: "
+                            "N = 64, d = 0.75, T* = 15.81 ... 0.00211 over 680,000 sweeps)")
+    _add_scene_args(anneal, n=64, diameter=0.75, box=(3.0, 3.0, 5.0), temperature=False)
+    anneal.add_argument("--schedules", nargs="+", default=None, metavar="SCHEDULE",
+                        help="K schedules, each KIND[:key=value,...] (thesis, stages, exponential, cosine, "
+                        "linear, piecewise, constant) or JSON; with --replicas R: K x R members")
+    anneal.add_argument("--scale", type=_positive_float("--scale"), default=1.0,
+                        help="scale the default thesis schedule's stage lengths (0.01: 6,800 sweeps)")
+    anneal.add_argument("--quench", type=_nonnegative_int("--quench"), default=0,
+                        help="athermal sweeps appended to every schedule")
+    anneal.add_argument("--chunk", type=_positive_int("--chunk"), default=500)
+    _add_outputs(anneal)
+
+    scan = sub.add_parser("scan", help="system sizes in one batched ensemble (default the thesis's "
+                          "N = 64/125/216/343/1000 with d = 0.75/0.55/0.45/0.40/0.3, 3 x 3 x 5 box)")
+    scan.add_argument("--systems", default="64:0.75,125:0.55,216:0.45,343:0.40,1000:0.3",
+                      help="comma-separated N:d pairs")
+    scan.add_argument("--box", type=_nonnegative_float("--box"), nargs=3, default=[3.0, 3.0, 5.0],
+                      metavar=("LX", "LY", "H"))
+    scan.add_argument("--replicas", type=_positive_int("--replicas"), default=3, help="members per system")
+    scan.add_argument("--seed", type=int, default=0)
+    scan.add_argument("--temperature", type=_nonnegative_float("--temperature"), default=0.0)
+    scan.add_argument("--max-move-fraction", type=_positive_float("--max-move-fraction"), default=1.0 / 6.0,
+                      help="each member's delta / d")
+    scan.add_argument("--dtype", choices=("float32", "float64"), default="float32")
+    _add_pour_args(scan, max_sweeps=44000)
+    _add_outputs(scan)
+
+    run = sub.add_parser("run", help="run a scene file (TOML), or continue one with --resume")
+    run.add_argument("scene", nargs="?", default=None, help="scene file (TOML); optional with --resume "
+                     "(then it must match the checkpoint)")
+    run.add_argument("--out", default=None, help="output folder (required unless --resume)")
+    run.add_argument("--resume", default=None, metavar="DIR",
+                     help="continue the run in DIR from its latest checkpoint (bit-identical)")
     run.add_argument("--replicas", type=_positive_int("--replicas"), default=None)
+    run.add_argument("--checkpoint-every", type=_nonnegative_int("--checkpoint-every"), default=None,
+                     help="checkpoint every this many sweeps (default 10000; 0: never)")
+    run.add_argument("--trace-every", type=_positive_int("--trace-every"), default=100,
+                     help="sweeps per trace.csv row (1: every pass, like the thesis's mc3d.erg)")
     run.add_argument("--json", action="store_true", help="print the summary as JSON")
     run.add_argument("--no-progress", action="store_true")
 
@@ -98,6 +218,23 @@ def _print_summary(summary: dict) -> None:
     for proto in summary["protocols"]:
         if proto["kind"] == "pour":
             lines.append(f"pour passes         {proto['passes']} (converged: {proto['converged']})")
+        elif proto["kind"] == "shake":
+            lines.append(f"shake cycles        {proto['cycles']} (amplitude {proto['amplitude'][0]:.4g})")
+            for rec in proto["records"]:
+                phi = rec["bulk_packing_fraction"]
+                text = ", ".join("-" if v is None else f"{v:.4f}" for v in phi)
+                lines.append(f"  cycle {rec['cycle']:<3d}        passes {rec['passes']}  bulk phi {text}")
+        elif proto["kind"] == "anneal":
+            labels = "; ".join(s["label"] for s in proto["schedules"])
+            lines.append(f"anneal sweeps       {proto['sweeps']} ({labels})")
+    for row in summary.get("schedule_sweep", []):
+        st = row["bulk_packing_fraction"]
+        lines.append(f"schedule            {row['label']}: phi {st['mean']:.4f} +- {st['std']:.4f} "
+                     f"(n = {st['count']})")
+    for row in summary.get("size_scan", []):
+        st = row["bulk_packing_fraction"]
+        lines.append(f"N = {row['n']:<5d} d = {row['diameter']:<6g} phi {st['mean']:.4f} +- {st['std']:.4f} "
+                     f"(n = {st['count']})" + (f"  passes {row['passes']}" if "passes" in row else ""))
     if phi is not None:
         lines.append("bulk packing frac.  " + ", ".join(f"{v:.4f}" for v in phi)
                      + "  (3 d above the floor to 2 d below the top)")
@@ -111,6 +248,15 @@ def _print_summary(summary: dict) -> None:
     print("\n".join(lines))
 
 
+def _pour_options(args, max_sweeps=None):
+    return dict(criterion=args.criterion, window=args.window, tolerance=args.tolerance, eps=args.eps,
+                max_sweeps=args.max_sweeps if max_sweeps is None else max_sweeps)
+
+
+def _checkpoint_every(args):
+    return args.checkpoint_every if args.out else 0
+
+
 def _run_pour(args) -> dict:
     from .config import RunSpec, InitSpec, ProtocolSpec
     from .jobs import execute
@@ -118,19 +264,87 @@ def _run_pour(args) -> dict:
 
     scene = Scene.create(args.n, args.box, args.diameter, max_move=args.max_move,
                          temperature=args.temperature, strategy=args.strategy, dtype=args.dtype)
-    options = dict(criterion=args.criterion, window=args.window, tolerance=args.tolerance,
-                   eps=args.eps, max_sweeps=args.max_sweeps)
-    spec = RunSpec(scene=scene, init=InitSpec("random", {}), protocols=[ProtocolSpec("pour", options)],
+    spec = RunSpec(scene=scene, init=InitSpec("random", {}), protocols=[ProtocolSpec("pour", _pour_options(args))],
                    seed=args.seed, replicas=args.replicas)
-    return execute(spec, args.out, progress=not args.no_progress)
+    return execute(spec, args.out, progress=not args.no_progress, checkpoint_every=_checkpoint_every(args))
+
+
+def _run_shake(args) -> dict:
+    from .config import RunSpec, InitSpec, ProtocolSpec
+    from .jobs import execute
+    from .scene import Scene
+
+    scene = Scene.create(args.n, args.box, args.diameter, max_move=args.max_move,
+                         temperature=args.temperature, strategy=args.strategy, dtype=args.dtype)
+    protocols = []
+    if args.start_file is None:
+        init = InitSpec("random", {})
+        protocols.append(ProtocolSpec("pour", _pour_options(args)))
+    else:
+        init = InitSpec("file", {"path": args.start_file})
+    shake = dict(cycles=args.cycles, amplitude=args.amplitude * args.diameter,
+                 stop_when_stalled=args.until_stalled, patience=args.patience)
+    if args.passes is not None:
+        shake["passes"] = args.passes
+    else:
+        shake.update(_pour_options(args, max_sweeps=args.cycle_max_sweeps))
+    protocols.append(ProtocolSpec("shake", shake))
+    spec = RunSpec(scene=scene, init=init, protocols=protocols, seed=args.seed, replicas=args.replicas)
+    return execute(spec, args.out, progress=not args.no_progress, checkpoint_every=_checkpoint_every(args))
+
+
+def _run_anneal(args) -> dict:
+    from . import schedules as schedules_lib
+    from .scene import Scene
+    from .studies import schedule_sweep
+
+    scene = Scene.create(args.n, args.box, args.diameter, max_move=args.max_move, thermal=True,
+                         strategy=args.strategy, dtype=args.dtype)
+    texts = args.schedules or [f"thesis:scale={args.scale!r}"]
+    schedules = [schedules_lib.parse(t) for t in texts]
+    result = schedule_sweep(scene, schedules, replicas=args.replicas, seed=args.seed, quench=args.quench,
+                            chunk=args.chunk, out_dir=args.out, progress=not args.no_progress,
+                            checkpoint_every=_checkpoint_every(args))
+    return result.summary
+
+
+def _run_scan(args) -> dict:
+    from .studies import size_scan
+
+    systems = []
+    for item in args.systems.split(","):
+        n, sep, d = item.partition(":")
+        try:
+            systems.append((int(n), float(d)))
+        except ValueError:
+            raise ValueError(f"--systems: expected comma-separated N:d pairs, got {item!r}") from None
+        if not sep:
+            raise ValueError(f"--systems: expected comma-separated N:d pairs, got {item!r}")
+    pour = dict(kind="pour", **_pour_options(args))
+    result = size_scan(systems, args.box, replicas=args.replicas, seed=args.seed, protocols=[pour],
+                       temperature=args.temperature, max_move_fraction=args.max_move_fraction,
+                       dtype=args.dtype, out_dir=args.out, progress=not args.no_progress,
+                       checkpoint_every=_checkpoint_every(args))
+    return result.summary
 
 
 def _run_file(args) -> dict:
     from .config import load_scene_file
-    from .jobs import execute
+    from .jobs import execute, resume
 
+    every = args.checkpoint_every
+    if args.resume is not None:
+        spec = load_scene_file(args.scene) if args.scene else None
+        return resume(args.resume, spec, replicas=args.replicas, out_dir=args.out,
+                      progress=not args.no_progress, checkpoint_every=every)
+    if args.scene is None:
+        raise ValueError("run: give a scene file (or --resume DIR to continue a run)")
+    if args.out is None:
+        raise ValueError("run: --out DIR is required (the output folder)")
     spec = load_scene_file(args.scene)
-    return execute(spec, args.out, replicas=args.replicas, progress=not args.no_progress)
+    return execute(spec, args.out, replicas=args.replicas, progress=not args.no_progress,
+                   trace_every=args.trace_every,
+                   checkpoint_every=DEFAULT_CHECKPOINT_EVERY if every is None else every)
 
 
 def main(argv=None) -> int:
@@ -148,6 +362,12 @@ def main(argv=None) -> int:
     try:
         if args.command == "pour":
             summary = _run_pour(args)
+        elif args.command == "shake":
+            summary = _run_shake(args)
+        elif args.command == "anneal":
+            summary = _run_anneal(args)
+        elif args.command == "scan":
+            summary = _run_scan(args)
         elif args.command == "run":
             summary = _run_file(args)
         else:
@@ -156,14 +376,19 @@ def main(argv=None) -> int:
         print(f"hsjax: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("hsjax: interrupted", file=sys.stderr)
+        out = getattr(args, "resume", None) or getattr(args, "out", None)
+        hint = ""
+        if out and os.path.isdir(os.path.join(out, "checkpoints")):
+            hint = f" (checkpoint saved; continue with: hsjax run --resume {out})"
+        print("hsjax: interrupted" + hint, file=sys.stderr)
         return 130
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
         _print_summary(summary)
-        if getattr(args, "out", None):
-            print(f"outputs in          {os.path.abspath(args.out)}")
+        out = getattr(args, "out", None) or getattr(args, "resume", None)
+        if out:
+            print(f"outputs in          {os.path.abspath(out)}")
     return 0
 
 

@@ -22,7 +22,18 @@ Contract (keys are case-sensitive; unknown keys are an error)::
     [[protocol]]
     kind = "pour"                   # criterion, window, tolerance, eps, max_sweeps, fortran_mean
     [[protocol]]
+    kind = "shake"                  # amplitude (default d_ref / 6), cycles (10), passes (a fixed
+                                    # count per cycle) or the pour keys (settle per member),
+                                    # stop_when_stalled, min_rise, patience; needs no ceiling
+    [[protocol]]
+    kind = "anneal"                 # schedule = "thesis:scale=0.01" or a table
+                                    # {kind = "exponential", start = 15.81, end = 0.002, sweeps = 1e4};
+                                    # or schedules = [...] (K schedules, members in K equal groups);
+                                    # needs thermal = true (see hsjax.schedules); chunk
+    [[protocol]]
     kind = "sample"                 # sweeps, equilibrate, every
+
+Protocols run in order on the same ensemble.
 
 Every problem is reported as :class:`ConfigError` (a ``ValueError``) naming the key and the valid
 range, before anything is compiled.
@@ -43,7 +54,7 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
 from .scene import Scene, SceneError
 
 __all__ = ["ConfigError", "RunSpec", "InitSpec", "ProtocolSpec", "load_scene_file", "parse_config",
-           "PROTOCOL_KINDS", "INIT_METHODS"]
+           "PROTOCOL_KINDS", "INIT_METHODS", "spec_to_dict", "scene_from_dict", "check_protocols"]
 
 SCENE_KEYS = {
     "n", "box", "diameter", "diameters", "periodic", "ceiling", "gravity", "gravity_strength",
@@ -57,8 +68,11 @@ INIT_METHODS = {
     "layered": {"layers", "max_attempts"},
     "file": {"path"},
 }
+POUR_KEYS = {"criterion", "window", "tolerance", "eps", "max_sweeps", "fortran_mean", "chunk"}
 PROTOCOL_KINDS = {
-    "pour": {"criterion", "window", "tolerance", "eps", "max_sweeps", "fortran_mean", "chunk"},
+    "pour": POUR_KEYS,
+    "shake": POUR_KEYS | {"amplitude", "cycles", "passes", "stop_when_stalled", "min_rise", "patience"},
+    "anneal": {"schedule", "schedules", "chunk"},
     "sample": {"sweeps", "equilibrate", "every"},
 }
 
@@ -128,22 +142,59 @@ def _check_protocol(index: int, entry) -> ProtocolSpec:
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)} for kind '{kind}'; allowed "
                           f"{sorted(PROTOCOL_KINDS[kind])}")
+    if kind in ("pour", "shake"):
+        _check_pour_options(where, options)
+    if kind == "shake":
+        for key in ("cycles", "passes", "patience"):
+            if key in options:
+                options[key] = _int(f"{where}.{key}", options[key], low=1)
+        if "amplitude" in options:
+            options["amplitude"] = _number(f"{where}.amplitude", options["amplitude"], low=0.0, strict=True)
+        if "min_rise" in options:
+            options["min_rise"] = _number(f"{where}.min_rise", options["min_rise"], low=0.0)
+        if "stop_when_stalled" in options and not isinstance(options["stop_when_stalled"], bool):
+            raise ConfigError(f"{where}.stop_when_stalled: expected true or false, got "
+                              f"{options['stop_when_stalled']!r}")
+    elif kind == "anneal":
+        from . import schedules as schedules_lib
+
+        if "schedule" in options and "schedules" in options:
+            raise ConfigError(f"{where}: give either schedule (all members) or schedules (one per group), not both")
+        raw = options.pop("schedule", None)
+        raw = [raw] if raw is not None else options.pop("schedules", ["thesis"])
+        if not isinstance(raw, list) or not raw:
+            raise ConfigError(f"{where}.schedules: expected a non-empty list of schedules")
+        parsed = []
+        for k, item in enumerate(raw):
+            try:
+                parsed.append(schedules_lib.from_dict(item))
+            except schedules_lib.ScheduleError as exc:
+                raise ConfigError(f"{where}.schedules[{k}]: {exc}") from None
+        if len({p.num_sweeps for p in parsed}) != 1:
+            raise ConfigError(f"{where}.schedules: the schedules of one anneal must have equal lengths, got "
+                              + ", ".join(f"{p.label} = {p.num_sweeps} sweeps" for p in parsed))
+        options["schedules"] = [p.to_dict() for p in parsed]
+        if "chunk" in options:
+            options["chunk"] = _int(f"{where}.chunk", options["chunk"], low=1)
     if kind == "sample":
         options["sweeps"] = _int(f"{where}.sweeps", options.get("sweeps", 1000), low=1)
         options["equilibrate"] = _int(f"{where}.equilibrate", options.get("equilibrate", 0), low=0)
         options["every"] = _int(f"{where}.every", options.get("every", 100), low=1)
-    elif kind == "pour":
-        if "criterion" in options and options["criterion"] not in ("plateau", "thesis"):
-            raise ConfigError(f"{where}.criterion: must be 'plateau' or 'thesis', got {options['criterion']!r}")
-        for key in ("window", "max_sweeps", "chunk"):
-            if key in options:
-                options[key] = _int(f"{where}.{key}", options[key], low=1)
-        for key in ("tolerance", "eps"):
-            if key in options:
-                options[key] = _number(f"{where}.{key}", options[key], low=0.0)
-        if "fortran_mean" in options and not isinstance(options["fortran_mean"], bool):
-            raise ConfigError(f"{where}.fortran_mean: expected true or false, got {options['fortran_mean']!r}")
     return ProtocolSpec(kind=kind, options=options)
+
+
+def _check_pour_options(where, options):
+    criteria = ("plateau", "thesis", "passes")
+    if "criterion" in options and options["criterion"] not in criteria:
+        raise ConfigError(f"{where}.criterion: must be one of {criteria}, got {options['criterion']!r}")
+    for key in ("window", "max_sweeps", "chunk"):
+        if key in options:
+            options[key] = _int(f"{where}.{key}", options[key], low=1)
+    for key in ("tolerance", "eps"):
+        if key in options:
+            options[key] = _number(f"{where}.{key}", options[key], low=0.0)
+    if "fortran_mean" in options and not isinstance(options["fortran_mean"], bool):
+        raise ConfigError(f"{where}.fortran_mean: expected true or false, got {options['fortran_mean']!r}")
 
 
 def parse_config(data: dict, source: Optional[str] = None) -> RunSpec:
@@ -205,12 +256,65 @@ def parse_config(data: dict, source: Optional[str] = None) -> RunSpec:
     if not isinstance(protocols, list) or not protocols:
         raise ConfigError("protocol: expected a non-empty list of [[protocol]] tables")
     specs = [_check_protocol(i, entry) for i, entry in enumerate(protocols)]
-    for i, spec in enumerate(specs):
-        if spec.kind == "pour" and (not scene.has_gravity or not scene.has_floor):
-            raise ConfigError(f"protocol[{i}].kind: 'pour' needs gravity = true and a floor "
-                              "(periodic z = false)")
+    check_protocols(scene, specs)
     return RunSpec(scene=scene, init=InitSpec(method, init_options), protocols=specs, seed=seed,
                    replicas=replicas, source=source)
+
+
+def check_protocols(scene, specs) -> None:
+    """Scene-dependent protocol checks (before anything is compiled)."""
+    for i, spec in enumerate(specs):
+        if spec.kind in ("pour", "shake") and (not scene.has_gravity or not scene.has_floor):
+            raise ConfigError(f"protocol[{i}].kind: '{spec.kind}' needs gravity = true and a floor "
+                              "(periodic z = false)")
+        if spec.kind == "shake" and scene.has_ceiling:
+            raise ConfigError(f"protocol[{i}].kind: 'shake' lifts every sphere and needs a free top; the scene "
+                              f"has a ceiling at {float(scene.ceiling_height):g} (set ceiling = false)")
+        if spec.kind == "anneal" and not scene.thermal:
+            from . import schedules as schedules_lib
+
+            if any(schedules_lib.from_dict(s).table().max() > 0 for s in spec.options["schedules"]):
+                raise ConfigError(f"protocol[{i}]: 'anneal' runs temperatures > 0, but the scene is athermal; "
+                                  "set thermal = true (or a temperature > 0)")
+
+
+def scene_from_dict(data: dict) -> Scene:
+    """A :class:`Scene` from :meth:`Scene.to_dict` output (checkpoints, ``run.json``)."""
+    spec = dict(data)
+    n, box = spec.pop("n"), spec.pop("box")
+    if spec.get("dtype") == "float64":
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+    try:
+        return Scene.create(n, box, **spec)
+    except (SceneError, TypeError) as exc:
+        raise ConfigError(f"scene: {exc}") from None
+
+
+def spec_to_dict(spec: RunSpec, replicas: Optional[int] = None) -> dict:
+    """The JSON recipe of a run (stored in ``run.json`` and in checkpoints).
+
+    ``parse_config``-compatible: scene keys at the top level, ``init``, ``protocol``, ``seed``,
+    ``replicas``.
+    """
+    out = dict(spec.scene.to_dict())
+    out.update(seed=int(spec.seed), replicas=int(replicas or spec.replicas),
+               init=dict(method=spec.init.method, **spec.init.options),
+               protocol=[dict(kind=p.kind, **_plain(p.options)) for p in spec.protocols])
+    return out
+
+
+def _plain(value):
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if hasattr(value, "to_dict"):
+        return value.to_dict()
+    if hasattr(value, "item"):
+        return value.item()
+    return value
 
 
 def load_scene_file(path) -> RunSpec:

@@ -1,36 +1,60 @@
-"""Execute a parsed scene file: initial configurations, the protocol list, outputs, a summary.
+"""Execute a run: initial configurations, the protocol list, checkpoints, outputs, a summary.
+
+:func:`execute` runs a parsed scene file (:class:`~hsjax.config.RunSpec`); :func:`run_job` runs
+a protocol list on any prepared ensemble (the padded ensembles of :mod:`hsjax.studies`);
+:func:`resume` continues a run from its last checkpoint, bit-identically.
 
 Output contract of a run folder:
 
-* ``summary.json``: scene, seed, replicas, per-member results, wall time, trial moves per second.
+* ``summary.json``: scene, seed, replicas, per-protocol results (pour passes per member, shake
+  cycles, anneal schedules), per-member final results, wall time, trial moves per second.
 * ``trace.csv``: one row per member every ``every`` sweeps (100 by default; a sample protocol's
   own ``every``): protocol index and kind, member, sweep, potential energy ``U / (m_ref g d_ref)``,
   acceptance rate over the interval, lowest and highest centre height. It is the equivalent of
-  the thesis's per-pass energy file ``mc3d.erg``.
+  the thesis's per-pass energy file ``mc3d.erg`` (``trace_every = 1`` gives every pass).
 * ``final.npz``: ``positions`` (B, N, 3), ``diameters`` (N,), ``box`` (3,), ``periodic`` (3,),
-  ``active`` (B, N).
+  ``active`` (B, N), ``member_diameters`` (B, N).
+* ``final.gsd``, ``final.xyz``: the final packings, one frame per member (see
+  :mod:`hsjax.trajectory`); ``trajectory/member_BBB.gsd`` and ``.xyz``: frames after every
+  protocol, every shake cycle and every sample.
+* ``cycles.csv`` (shake protocols): protocol, cycle, member, passes, energy after the lift and
+  after settling, bulk packing fraction.
 * ``samples.npz`` (sample protocols): ``positions`` (B, S, N, 3), ``sweeps`` (S,).
+* ``run.json``: the recipe (scene, seed, replicas, init, protocols), enough to resume.
+* ``checkpoints/`` (with ``checkpoint_every``): orbax checkpoints (:mod:`hsjax.checkpoint`) and
+  ``progress.json`` (the sweeps done after the latest chunk, and those of the latest checkpoint).
+
+Checkpoints are written between chunks every ``checkpoint_every`` sweeps, at the end of every
+protocol, and on Ctrl-C (the last completed chunk), so a run killed hard loses at most one
+checkpoint interval.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import platform
 import time
-from typing import Optional
+import types
+from typing import Callable, List, Optional
 
 import jax
 import numpy as np
 
 from . import __version__
+from . import checkpoint as ckpt_lib
 from . import initial
 from . import io as io_lib
 from . import protocols as protocols_lib
 from . import rng as rng_lib
 from . import run as run_lib
-from .config import RunSpec
+from .config import ProtocolSpec, RunSpec, check_protocols, scene_from_dict, spec_to_dict
 
-__all__ = ["initial_positions", "execute", "bulk_summary"]
+__all__ = ["initial_positions", "execute", "run_job", "resume", "bulk_summary", "TraceRecorder",
+           "recipe_fingerprint"]
+
+CHECKPOINT_FOLDER = "checkpoints"
 
 
 def initial_positions(scene, init_spec, key) -> np.ndarray:
@@ -50,12 +74,12 @@ def initial_positions(scene, init_spec, key) -> np.ndarray:
     raise ValueError(f"init.method: unknown {method!r}")
 
 
-def bulk_summary(scene, positions, active=None) -> dict:
+def bulk_summary(scene, positions, active=None, diameters=None) -> dict:
     """Bulk packing fraction (3 d above the floor to 2 d below the top) and mean height per member."""
     from .analysis import bulk_packing_fraction
 
     pos = np.asarray(positions, np.float64)
-    diam = np.asarray(scene.diameters, np.float64)
+    diam = np.asarray(scene.diameters if diameters is None else diameters, np.float64)
     act = np.ones(pos.shape[:2], bool) if active is None else np.asarray(active, bool)
     out = dict(mean_height=[float(np.mean(p[a, 2])) for p, a in zip(pos, act)])
     if scene.has_floor:
@@ -67,92 +91,553 @@ def bulk_summary(scene, positions, active=None) -> dict:
             out["bulk_packing_fraction_note"] = str(exc)
     else:
         volume = float(np.prod(np.asarray(scene.box)))
-        out["packing_fraction"] = float(np.sum(np.pi / 6 * diam**3) / volume)
+        d = np.broadcast_to(diam, pos.shape[:2])
+        out["packing_fraction"] = [float(np.sum(np.pi / 6 * d[b][act[b]] ** 3) / volume)
+                                   for b in range(pos.shape[0])]
+        if diameters is None:
+            out["packing_fraction"] = out["packing_fraction"][0]
     return out
 
 
-def _trace_rows(infos, protocol_index, kind, sweep_offset, every):
-    rows = []
-    sweeps, batch = infos["accepted"].shape
-    for start in range(0, sweeps, every):
-        stop = min(sweeps, start + every)
-        acc = infos["accepted"][start:stop].sum(0)
-        att = np.maximum(infos["attempted"][start:stop].sum(0), 1)
-        for b in range(batch):
-            rows.append([protocol_index, kind, b, sweep_offset + stop,
-                         f"{infos['potential_energy'][stop - 1, b]:.9g}", f"{acc[b] / att[b]:.6g}",
-                         f"{infos['z_min'][stop - 1, b]:.9g}", f"{infos['z_max'][stop - 1, b]:.9g}"])
-    return rows
+def _check_members(scene, positions, diameters, active) -> list:
+    """Overlap / wall checks per member with its own diameters, active spheres only."""
+    out = []
+    for p, d, a in zip(np.asarray(positions), np.asarray(diameters), np.asarray(active)):
+        view = types.SimpleNamespace(diameters=d[a], box=scene.box, periodic=scene.periodic,
+                                     has_ceiling=scene.has_ceiling, ceiling_height=scene.ceiling_height)
+        out.append(initial.check_configuration(view, p[a]))
+    return out
+
+
+# ----------------------------------------------------------------------------- trace
+class TraceRecorder:
+    """Streams per-sweep infos into ``trace.csv`` rows (every ``every`` sweeps of a protocol,
+    plus a last partial block at its end); resumable (its state goes into checkpoints)."""
+
+    COLUMNS = ("protocol", "member", "sweep", "potential_energy", "acceptance", "z_min", "z_max")
+
+    def __init__(self, batch: int):
+        self.batch = int(batch)
+        self.rows: List[np.ndarray] = []  # each (B, 7)
+        self.protocol, self.every, self.offset = -1, 1, 0
+        self._reset_block()
+        self.in_protocol = 0  # sweeps of the current protocol
+
+    def _reset_block(self):
+        self.acc = np.zeros(self.batch, np.int64)
+        self.att = np.zeros(self.batch, np.int64)
+        self.count = 0
+        self.last = np.zeros((3, self.batch))
+
+    def begin(self, protocol: int, every: int, offset: int):
+        self.protocol, self.every, self.offset = int(protocol), int(every), int(offset)
+        self.in_protocol = 0
+        self._reset_block()
+
+    def feed(self, infos: dict):
+        sweeps = infos["accepted"].shape[0]
+        i = 0
+        while i < sweeps:
+            take = min(self.every - self.count, sweeps - i)
+            sl = slice(i, i + take)
+            self.acc += infos["accepted"][sl].sum(0)
+            self.att += infos["attempted"][sl].sum(0)
+            last = i + take - 1
+            self.last = np.stack([infos["potential_energy"][last], infos["z_min"][last], infos["z_max"][last]])
+            self.count += take
+            self.in_protocol += take
+            i += take
+            if self.count == self.every:
+                self._emit()
+
+    def _emit(self):
+        sweep = self.offset + self.in_protocol
+        acceptance = self.acc / np.maximum(self.att, 1)
+        block = np.stack([np.full(self.batch, self.protocol), np.arange(self.batch), np.full(self.batch, sweep),
+                          self.last[0], acceptance, self.last[1], self.last[2]], axis=1).astype(np.float64)
+        self.rows.append(block)
+        self._reset_block()
+
+    def end(self):
+        if self.count:
+            self._emit()
+
+    def csv_rows(self, kinds) -> list:
+        out = []
+        for block in self.rows:
+            for row in block:
+                out.append([int(row[0]), kinds[int(row[0])], int(row[1]), int(row[2]), f"{row[3]:.9g}",
+                            f"{row[4]:.6g}", f"{row[5]:.9g}", f"{row[6]:.9g}"])
+        return out
+
+    def state(self) -> dict:
+        rows = np.concatenate(self.rows) if self.rows else np.zeros((0, 7))
+        return dict(rows=rows, acc=self.acc, att=self.att, last=self.last,
+                    scalars=np.array([self.protocol, self.every, self.offset, self.count, self.in_protocol]))
+
+    def load(self, state: dict):
+        rows = np.asarray(state["rows"], np.float64).reshape(-1, 7)
+        self.rows = [rows[i : i + self.batch] for i in range(0, len(rows), self.batch)]
+        self.acc = np.asarray(state["acc"], np.int64).copy()
+        self.att = np.asarray(state["att"], np.int64).copy()
+        self.last = np.asarray(state["last"], np.float64).copy()
+        self.protocol, self.every, self.offset, self.count, self.in_protocol = (
+            int(v) for v in np.asarray(state["scalars"]))
+
+
+# ----------------------------------------------------------------------------- recipe
+def recipe_fingerprint(recipe: dict) -> str:
+    """SHA-256 of the canonical JSON of a run recipe."""
+    text = json.dumps(recipe, sort_keys=True, default=_plain)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _plain(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(type(value).__name__)
+
+
+def _differences(a, b, prefix=""):
+    """Human-readable differences between two JSON trees."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for key in sorted(set(a) | set(b)):
+            out += _differences(a.get(key, "<missing>"), b.get(key, "<missing>"), f"{prefix}{key}.")
+        return out
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b) and len(a) <= 16:
+        out = []
+        for i, (x, y) in enumerate(zip(a, b)):
+            out += _differences(x, y, f"{prefix}{i}.")
+        return out
+    if a != b:
+        def short(v):
+            text = json.dumps(v, default=_plain)
+            return text if len(text) <= 60 else text[:57] + "..."
+
+        return [f"{prefix.rstrip('.')}: checkpoint {short(a)}, now {short(b)}"]
+    return []
+
+
+# ----------------------------------------------------------------------------- protocol dispatch
+def _run_protocol(kind, ens, options, *, progress, resume, on_chunk):
+    """Run one protocol; returns ``(ensemble, result dict, frames, extra)``; frames are
+    ``(positions (B, N, 3), label, sweeps since the protocol's start)``."""
+    opts = dict(options)
+    if kind == "pour":
+        res = protocols_lib.pour(ens, progress=progress, resume=resume, on_chunk=on_chunk, **opts)
+        ens = res.run.ensemble
+        result = dict(kind="pour", passes=res.passes.tolist(), converged=res.converged.tolist(),
+                      sweeps=res.sweeps)
+        return ens, result, [], None
+    if kind == "shake":
+        res = protocols_lib.shake(ens, progress=progress, resume=resume, on_chunk=on_chunk, **opts)
+        ens = res.run.ensemble
+        result = dict(kind="shake", cycles=res.cycles, amplitude=res.amplitude.tolist(),
+                      sweeps=int(np.sum(res.sweeps)), stalled=res.stalled.tolist(),
+                      initial_bulk_packing_fraction=[None if np.isnan(v) else float(v)
+                                                     for v in res.packing_fraction[0]],
+                      records=res.records())
+        ends = np.cumsum(res.sweeps)
+        frames = [(res.frames[c], f"shake cycle {c + 1}", int(ends[c])) for c in range(res.cycles)]
+        return ens, result, frames, None
+    if kind == "anneal":
+        schedules = opts.pop("schedules", None) or [opts.pop("schedule", "thesis")]
+        res = protocols_lib.anneal(ens, schedules, progress=progress, resume=resume, on_chunk=on_chunk, **opts)
+        ens = res.run.ensemble
+        result = dict(kind="anneal", sweeps=int(res.temperatures.shape[0]),
+                      schedules=[dict(s.to_dict(), label=s.label) for s in res.schedules],
+                      schedule_of_member=res.members.tolist(),
+                      final_temperature=res.temperatures[-1].tolist())
+        return ens, result, [], None
+    if kind == "sample":
+        run_res, samples, sample_sweeps = protocols_lib.sample(
+            ens, opts.get("sweeps", 1000), equilibrate=opts.get("equilibrate", 0),
+            every=opts.get("every", 100), progress=progress, resume=resume, on_chunk=on_chunk)
+        ens = run_res.ensemble
+        result = dict(kind="sample", sweeps=int(opts.get("sweeps", 1000) + opts.get("equilibrate", 0)),
+                      samples=int(samples.shape[1]))
+        frames = [(samples[:, k], "sample", int(sample_sweeps[k])) for k in range(samples.shape[1])]
+        return ens, result, frames, (samples, sample_sweeps)
+    raise ValueError(f"protocol kind: unsupported {kind!r}")  # pragma: no cover
+
+
+def _trace_every(protocol, trace_every):
+    if protocol.kind == "sample":
+        return int(protocol.options.get("every", 100))
+    return int(trace_every)
+
+
+# ----------------------------------------------------------------------------- the job
+class _Job:
+    """A resumable run of a protocol list on one ensemble (host object)."""
+
+    def __init__(self, ens, protocols, *, recipe, out_dir, progress, trace_every, checkpoint_every,
+                 chunk_hook, init_seconds=0.0):
+        self.ens = ens
+        self.protocols = list(protocols)
+        self.recipe = recipe
+        self.out_dir = out_dir
+        self.progress = progress
+        self.trace_every = int(trace_every)
+        self.checkpoint_every = int(checkpoint_every or 0)
+        self.chunk_hook = chunk_hook
+        self.init_seconds = float(init_seconds)
+        self.index = 0
+        self.position = None
+        self.results: list = []
+        self.recorder = TraceRecorder(ens.size)
+        self.frames: list = []  # (positions (B, N, 3), sweep, label)
+        self.samples = None
+        self.done = 0  # sweeps recorded in the trace (all protocols)
+        self.wall, self.trials = 0.0, 0
+        self.since_save = 0
+        self.saved_at = None  # (index, done) of the last checkpoint
+        self.checkpointer = None
+        if out_dir is not None and self.checkpoint_every > 0:
+            self.checkpointer = ckpt_lib.Checkpointer(os.path.join(out_dir, CHECKPOINT_FOLDER))
+
+    # -- checkpoints
+    def _snapshot(self):
+        ens_tree, ens_meta = ckpt_lib.ensemble_tree(self.ens)
+        tree = dict(ensemble=ens_tree, position=self.position, trace=self.recorder.state(),
+                    frames=[f[0] for f in self.frames],
+                    samples=None if self.samples is None else list(self.samples))
+        meta = dict(hsjax_version=__version__, fingerprint=recipe_fingerprint(self.recipe), recipe=self.recipe,
+                    ensemble=ens_meta, protocol=self.index, results=self.results, done=self.done,
+                    wall=self.wall, trials=self.trials, init_seconds=self.init_seconds,
+                    checkpoint_every=self.checkpoint_every, trace_every=self.trace_every,
+                    frame_labels=[[int(f[1]), f[2]] for f in self.frames])
+        return tree, meta
+
+    def save(self):
+        if self.checkpointer is None or self.saved_at == (self.index, self.done, self.position is None):
+            return
+        tree, meta = self._snapshot()
+        step = self.checkpointer.save(tree, meta)
+        self.saved_at = (self.index, self.done, self.position is None)
+        self.since_save = 0
+        self._write_progress(step)
+
+    def _write_progress(self, step=None):
+        if self.checkpointer is None:
+            return
+        info = dict(protocol=self.index, sweeps=self.done,
+                    checkpoint=None if self.saved_at is None else dict(
+                        step=step if step is not None else self.checkpointer.latest_step(),
+                        protocol=self.saved_at[0], sweeps=self.saved_at[1]))
+        io_lib.write_json(os.path.join(self.out_dir, "progress.json"), info)
+
+    def load(self, tree, meta):
+        self.index = int(meta["protocol"])
+        self.position = tree.get("position")
+        self.results = list(meta["results"])
+        self.recorder.load(tree["trace"])
+        labels = meta.get("frame_labels", [])
+        self.frames = [(np.asarray(p), int(lab[0]), lab[1]) for p, lab in zip(tree.get("frames") or [], labels)]
+        samples = tree.get("samples")
+        self.samples = None if samples is None else (np.asarray(samples[0]), np.asarray(samples[1]))
+        self.done, self.wall, self.trials = int(meta["done"]), float(meta["wall"]), int(meta["trials"])
+        self.init_seconds = float(meta.get("init_seconds", 0.0))
+        self.saved_at = (self.index, self.done, self.position is None)
+
+    # -- running
+    def _on_chunk(self, ens, infos, position):
+        now = time.perf_counter()
+        self.wall += now - self._tick
+        self.ens = ens
+        self.position = position
+        self.recorder.feed(infos)
+        sweeps = int(infos["accepted"].shape[0])
+        self.done += sweeps
+        self.trials += int(infos["attempted"].sum())
+        self.since_save += sweeps
+        if self.checkpointer is not None:
+            if self.since_save >= self.checkpoint_every:
+                self.save()
+            else:
+                self._write_progress()
+        if self.chunk_hook is not None:
+            self.chunk_hook(self)
+        self._tick = time.perf_counter()
+
+    def run(self) -> dict:
+        try:
+            while self.index < len(self.protocols):
+                protocol = self.protocols[self.index]
+                resume_position, self.position = self.position, None
+                if resume_position is None:
+                    self.recorder.begin(self.index, _trace_every(protocol, self.trace_every), self.done)
+                self._tick = time.perf_counter()
+                ens, result, frames, extra = _run_protocol(
+                    protocol.kind, self.ens, protocol.options, progress=self.progress,
+                    resume=resume_position, on_chunk=self._on_chunk)
+                self.wall += time.perf_counter() - self._tick
+                self.ens = ens
+                self.recorder.end()
+                self.results.append(result)
+                first = self.recorder.offset  # sweeps done before this protocol
+                self.frames += [(np.asarray(p), first + offset, label) for p, label, offset in frames]
+                if extra is not None:
+                    self.samples = extra
+                self.frames.append((np.asarray(ens.state.positions), self.done, f"end of {protocol.kind}"))
+                self.index += 1
+                self.position = None
+                if self.saved_at is not None or self.since_save >= max(self.checkpoint_every, 1):
+                    self.save()  # a long run: also keep the protocol boundaries
+        except KeyboardInterrupt:
+            # Keep the last completed chunk: it is a consistent (state, position) pair.
+            if self.position is not None or self.index < len(self.protocols):
+                self.save()
+            raise
+        if self.checkpointer is not None:
+            self.checkpointer.close()
+        return self.finish()
+
+    # -- outputs
+    def finish(self) -> dict:
+        from . import trajectory
+
+        ens = self.ens
+        scene = ens.scene
+        final = np.asarray(ens.state.positions)
+        active = np.asarray(ens.state.active)
+        member_d = np.asarray(ens.diameters)
+        check = _check_members(scene, final, member_d, active)
+        padded = not bool(active.all()) or not np.allclose(member_d, np.asarray(scene.diameters)[None])
+        summary = dict(
+            hsjax_version=__version__,
+            scene=scene.to_dict(),
+            seed=self.recipe.get("seed"),
+            replicas=ens.size,
+            init=dict(method=self.recipe.get("init", {}).get("method"), seconds=self.init_seconds),
+            protocols=self.results,
+            sweeps=self.done,
+            wall_time_s=self.wall,
+            trial_moves=self.trials,
+            trial_moves_per_second=self.trials / self.wall if self.wall > 0 else None,
+            overlaps=[c["overlaps"] for c in check],
+            outside=[c["outside"] for c in check],
+            machine=dict(platform=platform.platform(), processor=platform.processor(),
+                         jax_backend=jax.default_backend(), cpu_count=os.cpu_count()),
+        )
+        summary.update(bulk_summary(scene, final, active, member_d if padded else None))
+        from . import studies
+
+        study = self.recipe.get("study")
+        if study:
+            summary["study"] = study
+            if study.get("kind") == "size_scan":
+                summary["size_scan"] = studies.size_scan_table(summary, study["systems"], study["members"])
+        if any(p["kind"] == "anneal" for p in self.results):
+            phi, region = summary.get("bulk_packing_fraction"), "3 d above the floor to 2 d below the top"
+            if scene.has_floor and (phi is None or any(v is None for v in phi)):
+                # small annealed systems (the thesis's N = 64) are too thin for the default region
+                thin = protocols_lib.member_packing_fractions(ens, floor_margin=1.0, top_margin=1.0)
+                phi = [None if np.isnan(v) else float(v) for v in thin]
+                region = "1 d above the floor to 1 d below the top (too thin a bed for 3 d / 2 d)"
+            summary["schedule_sweep"] = studies.schedule_table(summary, phi, region)
+        out = self.out_dir
+        if out is None:
+            return summary
+        kinds = [p.kind for p in self.protocols]
+        io_lib.write_npz(os.path.join(out, "final.npz"), positions=final,
+                         diameters=np.asarray(scene.diameters), box=np.asarray(scene.box),
+                         periodic=np.asarray(scene.periodic), active=active, member_diameters=member_d)
+        io_lib.write_csv(os.path.join(out, "trace.csv"),
+                         ["protocol", "kind", "member", "sweep", "potential_energy", "acceptance",
+                          "z_min", "z_max"], self.recorder.csv_rows(kinds))
+        cycle_rows = []
+        for index, result in enumerate(self.results):
+            if result["kind"] != "shake":
+                continue
+            for rec in result["records"]:
+                for b in range(ens.size):
+                    phi = rec["bulk_packing_fraction"][b]
+                    lifted = rec["lifted_energy"][b]
+                    cycle_rows.append([index, rec["cycle"], b, rec["passes"][b],
+                                       "" if lifted is None else f"{lifted:.9g}", f"{rec['energy'][b]:.9g}",
+                                       "" if phi is None else f"{phi:.6g}"])
+        if cycle_rows:
+            io_lib.write_csv(os.path.join(out, "cycles.csv"),
+                             ["protocol", "cycle", "member", "passes", "lifted_energy", "energy",
+                              "bulk_packing_fraction"], cycle_rows)
+        if self.samples is not None:
+            io_lib.write_npz(os.path.join(out, "samples.npz"), positions=self.samples[0],
+                             sweeps=np.asarray(self.samples[1]))
+        box = np.asarray(scene.box, np.float64)
+        masses = np.asarray(ens.weights, np.float64) * float(scene.reference_diameter)
+        energies = protocols_lib.member_energies(ens)
+        _atomic(os.path.join(out, "final.gsd"), lambda p: trajectory.write_gsd(
+            p, final, member_d, box, active=active, masses=masses, sweeps=[self.done] * ens.size,
+            members=np.arange(ens.size), energies=energies))
+        _atomic(os.path.join(out, "final.xyz"), lambda p: trajectory.write_xyz(
+            p, final, member_d, box, periodic=scene.periodic, active=active, sweeps=[self.done] * ens.size,
+            members=np.arange(ens.size), energies=energies))
+        if self.frames:
+            folder = os.path.join(out, "trajectory")
+            os.makedirs(folder, exist_ok=True)
+            stack = np.stack([f[0] for f in self.frames], axis=1)  # (B, F, N, 3)
+            sweeps = [f[1] for f in self.frames]
+            for b in range(ens.size):
+                base = os.path.join(folder, f"member_{b:03d}")
+                _atomic(base + ".gsd", lambda p, b=b: trajectory.write_gsd(
+                    p, stack[b], member_d[b], box, active=active[b], masses=masses[b], sweeps=sweeps,
+                    members=[b] * len(sweeps)))
+                _atomic(base + ".xyz", lambda p, b=b: trajectory.write_xyz(
+                    p, stack[b], member_d[b], box, periodic=scene.periodic, active=active[b], sweeps=sweeps,
+                    members=[b] * len(sweeps)))
+        io_lib.write_json(os.path.join(out, "summary.json"), summary)
+        return summary
+
+
+def _atomic(path, write):
+    folder = os.path.dirname(os.path.abspath(path))
+    tmp = os.path.join(folder, f".tmp-{os.getpid()}-{os.path.basename(path)}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+# ----------------------------------------------------------------------------- entry points
+def _prepare_out(out_dir, recipe):
+    if out_dir is None:
+        return
+    io_lib.ensure_writable_dir(out_dir)
+    existing = ckpt_lib.Checkpointer(os.path.join(out_dir, CHECKPOINT_FOLDER)).steps()
+    if existing:
+        raise ckpt_lib.CheckpointError(
+            f"--out: {out_dir!r} already holds checkpoints of a run; continue it with --resume {out_dir} "
+            "or choose another output folder")
+    io_lib.write_json(os.path.join(out_dir, "run.json"), recipe)
+
+
+def run_job(ens, protocols, *, recipe: dict, out_dir: Optional[str] = None, progress: bool = True,
+            trace_every: int = 100, checkpoint_every: int = 0, chunk_hook: Optional[Callable] = None,
+            init_seconds: float = 0.0) -> dict:
+    """Run ``protocols`` (a list of :class:`~hsjax.config.ProtocolSpec`) on a prepared ensemble.
+
+    Args:
+        ens: the :class:`~hsjax.run.Ensemble`.
+        protocols: the protocol list (kinds pour, shake, anneal, sample), run in order.
+        recipe: JSON description of the run (``run.json``; checked on resume).
+        out_dir: output folder (None: no files, the summary only).
+        progress: progress bars.
+        trace_every: sweeps per ``trace.csv`` row (sample protocols use their ``every``).
+        checkpoint_every: checkpoint every this many sweeps (0: never; needs ``out_dir``).
+        chunk_hook: ``chunk_hook(job)`` after every chunk (tests, monitoring).
+
+    Returns:
+        the summary dict (also written to ``summary.json``).
+    """
+    if isinstance(trace_every, bool) or int(trace_every) < 1:
+        raise ValueError(f"trace_every: expected an integer >= 1, got {trace_every!r}")
+    if int(checkpoint_every or 0) < 0:
+        raise ValueError(f"--checkpoint-every: expected an integer >= 0, got {checkpoint_every!r}")
+    return _run_job(ens, protocols, recipe=recipe, out_dir=out_dir, progress=progress, trace_every=trace_every,
+                    checkpoint_every=checkpoint_every, chunk_hook=chunk_hook, init_seconds=init_seconds)[0]
+
+
+def _run_job(ens, protocols, *, recipe, out_dir, progress, trace_every, checkpoint_every, chunk_hook,
+             init_seconds):
+    recipe = dict(recipe, trace_every=int(trace_every))
+    _prepare_out(out_dir, recipe)
+    job = _Job(ens, protocols, recipe=recipe, out_dir=out_dir, progress=progress, trace_every=trace_every,
+               checkpoint_every=checkpoint_every, chunk_hook=chunk_hook, init_seconds=init_seconds)
+    return job.run(), job
 
 
 def execute(spec: RunSpec, out_dir: Optional[str] = None, *, replicas: Optional[int] = None,
-            progress: bool = True, trace_every: int = 100) -> dict:
+            progress: bool = True, trace_every: int = 100, checkpoint_every: int = 0,
+            chunk_hook: Optional[Callable] = None) -> dict:
     """Run a scene file's protocols on ``replicas`` members and write the outputs to ``out_dir``."""
-    if out_dir is not None:
-        io_lib.ensure_writable_dir(out_dir)
     scene = spec.scene
     batch = int(replicas or spec.replicas)
     if batch < 1:
         raise ValueError(f"--replicas: must be >= 1, got {batch}")
+    check_protocols(scene, spec.protocols)
+    recipe = dict(spec_to_dict(spec, replicas=batch), trace_every=int(trace_every))
+    _prepare_out(out_dir, recipe)  # fail on a bad folder before the (possibly long) insertion
     order_key, member_keys, init_keys = rng_lib.ensemble_keys(spec.seed, batch)
     t0 = time.perf_counter()
     starts = np.stack([initial_positions(scene, spec.init, init_keys[b]) for b in range(batch)])
     init_time = time.perf_counter() - t0
     ens = run_lib.make_ensemble(scene, starts, order_key=order_key, member_keys=member_keys)
-    rows, results = [], []
-    samples = None
-    wall, trials, done = 0.0, 0, 0
-    for index, protocol in enumerate(spec.protocols):
-        opts = dict(protocol.options)
-        if protocol.kind == "pour":
-            res = protocols_lib.pour(ens, progress=progress, **opts)
-            run_res = res.run
-            results.append(dict(kind="pour", passes=res.passes.tolist(),
-                                converged=res.converged.tolist(), sweeps=run_res.sweeps))
-            every = trace_every
-        elif protocol.kind == "sample":
-            run_res, samples, sample_sweeps = protocols_lib.sample(
-                ens, opts["sweeps"], equilibrate=opts["equilibrate"], every=opts["every"],
-                progress=progress)
-            results.append(dict(kind="sample", sweeps=run_res.sweeps + opts["equilibrate"],
-                                samples=int(samples.shape[1])))
-            every = opts["every"]
-        else:  # pragma: no cover - the config validator rejects other kinds
-            raise ValueError(f"protocol[{index}].kind: unsupported {protocol.kind!r}")
-        rows.extend(_trace_rows(run_res.infos, index, protocol.kind, done, every))
-        done += run_res.infos["accepted"].shape[0]
-        wall += run_res.wall_time
-        trials += run_res.trial_moves
-        ens = run_res.ensemble
-    final = np.asarray(ens.state.positions)
-    active = np.asarray(ens.state.active)
-    check = [initial.check_configuration(scene, p) for p in final]
-    summary = dict(
-        hsjax_version=__version__,
-        scene=scene.to_dict(),
-        seed=spec.seed,
-        replicas=batch,
-        init=dict(method=spec.init.method, seconds=init_time),
-        protocols=results,
-        sweeps=done,
-        wall_time_s=wall,
-        trial_moves=trials,
-        trial_moves_per_second=trials / wall if wall > 0 else None,
-        overlaps=[c["overlaps"] for c in check],
-        outside=[c["outside"] for c in check],
-        machine=dict(platform=platform.platform(), processor=platform.processor(),
-                     jax_backend=jax.default_backend(), cpu_count=os.cpu_count()),
-    )
-    summary.update(bulk_summary(scene, final, active))
-    if out_dir is not None:
-        io_lib.write_npz(os.path.join(out_dir, "final.npz"), positions=final,
-                         diameters=np.asarray(scene.diameters), box=np.asarray(scene.box),
-                         periodic=np.asarray(scene.periodic), active=active)
-        io_lib.write_csv(os.path.join(out_dir, "trace.csv"),
-                         ["protocol", "kind", "member", "sweep", "potential_energy", "acceptance",
-                          "z_min", "z_max"], rows)
-        if samples is not None:
-            io_lib.write_npz(os.path.join(out_dir, "samples.npz"), positions=samples,
-                             sweeps=np.asarray(sample_sweeps))
-        io_lib.write_json(os.path.join(out_dir, "summary.json"), summary)
-    return summary
+    job = _Job(ens, spec.protocols, recipe=recipe, out_dir=out_dir, progress=progress,
+               trace_every=trace_every, checkpoint_every=checkpoint_every, chunk_hook=chunk_hook,
+               init_seconds=init_time)
+    return job.run()
+
+
+def checkpoint_folder(run_dir) -> str:
+    """The checkpoint folder of a run folder (or the folder itself if it holds checkpoints)."""
+    run_dir = os.fspath(run_dir)
+    inner = os.path.join(run_dir, CHECKPOINT_FOLDER)
+    if os.path.isdir(inner) or not ckpt_lib.Checkpointer(run_dir).steps():
+        return inner
+    return run_dir
+
+
+def resume(run_dir, spec: Optional[RunSpec] = None, *, replicas: Optional[int] = None,
+           out_dir: Optional[str] = None, progress: bool = True, checkpoint_every: Optional[int] = None,
+           chunk_hook: Optional[Callable] = None) -> dict:
+    """Continue a run from its latest checkpoint (bit-identical to an uninterrupted run).
+
+    Args:
+        run_dir: the run's output folder (holding ``checkpoints/``).
+        spec: optional scene file; it must describe the same run (scene, seed, replicas, init,
+            protocols) as the checkpoint.
+        replicas: optional, checked against the checkpoint like ``spec``.
+        out_dir: where to write the outputs (default ``run_dir``).
+        checkpoint_every: override the interval (default: the checkpoint's).
+
+    Raises:
+        CheckpointError: no checkpoint, a corrupt one, or one that belongs to another run.
+    """
+    folder = checkpoint_folder(run_dir)
+    checkpointer = ckpt_lib.Checkpointer(folder)
+    tree, meta = checkpointer.restore()
+    recipe = meta["recipe"]
+    where = f"--resume {os.fspath(run_dir)!r}"
+    if recipe_fingerprint(recipe) != meta.get("fingerprint"):
+        raise ckpt_lib.CheckpointError(f"{where}: the checkpoint's recipe does not match its fingerprint (corrupt)")
+    if spec is not None:
+        mine = dict(spec_to_dict(spec, replicas=replicas or recipe.get("replicas")),
+                    trace_every=recipe.get("trace_every"))
+        stored = {k: v for k, v in recipe.items() if k != "study"}
+        if recipe_fingerprint(mine) != recipe_fingerprint(stored):
+            diff = _differences(json.loads(json.dumps(stored, default=_plain)),
+                                json.loads(json.dumps(mine, default=_plain)))
+            raise ckpt_lib.CheckpointError(
+                f"{where}: the checkpoint belongs to another scene or run; it differs in "
+                + "; ".join(diff[:6]) + (" ..." if len(diff) > 6 else ""))
+    elif replicas is not None and int(replicas) != int(recipe.get("replicas", replicas)):
+        raise ckpt_lib.CheckpointError(f"{where}: the checkpoint has {recipe.get('replicas')} replicas, "
+                                       f"not {replicas}")
+    scene_dict = {k: v for k, v in recipe.items()
+                  if k not in ("seed", "replicas", "init", "protocol", "trace_every", "study")}
+    scene = scene_from_dict(scene_dict)
+    if scene.to_dict() != meta["ensemble"]["scene"]:
+        diff = _differences(meta["ensemble"]["scene"], scene.to_dict())
+        raise ckpt_lib.CheckpointError(f"{where}: the checkpoint's ensemble belongs to another scene: "
+                                       + "; ".join(diff[:6]))
+    ens = ckpt_lib.ensemble_from_tree(scene, tree["ensemble"], meta["ensemble"])
+    protocols = []
+    for entry in recipe["protocol"]:
+        entry = dict(entry)
+        protocols.append(ProtocolSpec(kind=entry.pop("kind"), options=entry))
+    out = os.fspath(out_dir) if out_dir is not None else os.fspath(run_dir)
+    io_lib.ensure_writable_dir(out)
+    every = meta.get("checkpoint_every", 0) if checkpoint_every is None else checkpoint_every
+    job = _Job(ens, protocols, recipe=recipe, out_dir=out, progress=progress,
+               trace_every=int(meta.get("trace_every", recipe.get("trace_every", 100))),
+               checkpoint_every=every, chunk_hook=chunk_hook)
+    if job.checkpointer is not None:
+        job.checkpointer = ckpt_lib.Checkpointer(folder)
+    job.load(tree, meta)
+    return job.run()

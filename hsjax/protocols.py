@@ -1,11 +1,15 @@
-"""Protocols: pour (settle until converged) and sample (equilibrium sampling).
+"""Protocols: pour, shake, anneal and sample, each a resumable sequence of jitted chunks.
 
-A pour runs the athermal (or any) dynamics until each member has settled. Convergence is tested
+Every protocol compiles to per-sweep parameter tables (:class:`~hsjax.state.SweepParams`, one
+column per member) fed to the run driver's scan in fixed-length chunks, so a batch of members with
+different lifts, temperatures or freeze masks runs in one jitted call (style guide G8, G10).
+
+**Pour** runs the athermal (or any) dynamics until each member has settled. Convergence is tested
 *inside* the jitted scan, per member, so a converged member is frozen from the next sweep on
 (it stops changing) while the others go on, and each member reports its own pass count; the host
 only stops the run when every member has converged (no data-dependent ``while_loop`` per member).
 
-Two criteria:
+Criteria:
 
 * ``"plateau"`` (default): block means of the potential energy over windows of ``window`` sweeps;
   a member has converged when its block mean fell by less than ``tolerance`` per sphere (in units
@@ -17,25 +21,70 @@ Two criteria:
   when ``|ebrat - 1| <= eps``. True means are used; ``fortran_mean=True`` reproduces the listing's
   biased SDEV mean (sum / (n - 1)) for exact replays. The criterion dilutes as 1/k^2 and does not
   certify a plateau (see the spec); it is here for fidelity.
+* ``"passes"``: exactly ``max_sweeps`` passes (a fixed pass count per shake cycle, as the thesis's
+  runs that ended at ``maxpas``).
+
+The criterion's numbers (window, tolerance, eps, pass cap, sphere count) are traced per-member
+leaves of the monitor state, so pours with different settings, and the shake cycles, reuse one
+compiled chunk; only the criterion family and ``fortran_mean`` are compiled in.
+
+**Shake** (seed-spec 5): each cycle lifts every active sphere of a member by the same amplitude
+(a rigid translation, ``SweepParams.lift`` on the first sweep of the cycle) and resettles it with
+the pour rule, with e(1) the energy after the lift. Cycles repeat up to ``cycles`` or, with
+``stop_when_stalled``, until a member's bulk packing fraction has stopped rising (per member: a
+stalled member is frozen while the others go on). Per cycle it records passes, the energy after
+the lift and after settling, and the bulk packing fraction.
+
+**Anneal** follows temperature schedules (:mod:`hsjax.schedules`): one per member, from a table
+(S, B), so K schedules x R replicas run as one ensemble.
+
+**Sample** equilibrates, then records configurations every ``every`` sweeps.
+
+Resuming. Each protocol accepts ``resume=`` (a position it reported) and ``on_chunk=`` (called
+after every chunk with ``(ensemble, infos_chunk, position)``). A position holds everything the
+protocol needs to continue exactly where it stopped (sweeps done, the monitor state, per-cycle
+records, samples); with the state's sweep counter (which drives every random number, see
+:mod:`hsjax.rng`) a resumed protocol is bit-identical to an uninterrupted one.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import NamedTuple, Optional
+from typing import Callable, NamedTuple, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import run as run_lib
+from . import schedules as schedules_lib
 
-__all__ = ["PourResult", "pour", "sample", "pour_monitor", "PourMonitorState"]
+__all__ = [
+    "PourResult",
+    "ShakeResult",
+    "AnnealResult",
+    "pour",
+    "shake",
+    "anneal",
+    "sample",
+    "pour_monitor",
+    "PourMonitorState",
+    "POUR_CRITERIA",
+    "member_energies",
+    "member_packing_fractions",
+    "merge_runs",
+]
+
+POUR_CRITERIA = ("plateau", "thesis", "passes")
 
 
 class PourMonitorState(NamedTuple):
-    """Per-member convergence bookkeeping (each leaf has leading axis B)."""
+    """Per-member convergence bookkeeping (each leaf has leading axis B).
+
+    The last five leaves are the criterion's parameters (traced, so changing them does not
+    recompile).
+    """
 
     converged: jax.Array  # bool
     passes: jax.Array  # int32 passes run until convergence (or so far)
@@ -46,26 +95,39 @@ class PourMonitorState(NamedTuple):
     cumulative_count: jax.Array
     previous_ratio_mean: jax.Array  # thesis ebrp
     last_ratio: jax.Array  # thesis ebrat
+    window: jax.Array  # int32 plateau window [sweeps]
+    tolerance: jax.Array  # plateau tolerance per sphere [m_ref g d_ref]; -inf never converges
+    eps: jax.Array  # thesis tolerance on the ratio
+    max_sweeps: jax.Array  # int32 pass cap
+    num_spheres: jax.Array  # active spheres per member (the plateau's "per sphere")
 
 
-def _init(batch, *, initial_energy, dtype):
-    e0 = jnp.broadcast_to(jnp.asarray(initial_energy, dtype), (batch,))
+def _init(batch, *, dtype, initial_energy=0.0, window=500, tolerance=2e-4, eps=1e-6,
+          max_sweeps=100_000, num_spheres=1.0, converged=False):
+    def vec(value, kind):
+        return jnp.broadcast_to(jnp.asarray(value, kind), (batch,))
+
     zero = jnp.zeros((batch,), dtype)
     return PourMonitorState(
-        converged=jnp.zeros((batch,), bool),
+        converged=vec(converged, bool),
         passes=jnp.zeros((batch,), jnp.int32),
         block_sum=zero,
         block_count=jnp.zeros((batch,), jnp.int32),
         previous_block_mean=jnp.full((batch,), jnp.nan, dtype),
-        cumulative_sum=e0,
+        cumulative_sum=vec(initial_energy, dtype),
         cumulative_count=jnp.ones((batch,), jnp.int32),
         previous_ratio_mean=jnp.full((batch,), jnp.nan, dtype),
         last_ratio=jnp.full((batch,), jnp.nan, dtype),
+        window=vec(window, jnp.int32),
+        tolerance=vec(tolerance, dtype),
+        eps=vec(eps, dtype),
+        max_sweeps=vec(max_sweeps, jnp.int32),
+        num_spheres=vec(num_spheres, dtype),
     )
 
 
-def _update(m: PourMonitorState, info, index, frozen_now, *, criterion, window, tolerance, eps,
-            num_spheres, fortran_mean, max_sweeps):
+def _update(m: PourMonitorState, info, index, frozen_now, *, criterion, fortran_mean):
+    del index
     running = ~m.converged & ~frozen_now
     energy = info.potential_energy
     passes = m.passes + running.astype(jnp.int32)
@@ -73,13 +135,13 @@ def _update(m: PourMonitorState, info, index, frozen_now, *, criterion, window, 
     if criterion == "plateau":
         block_sum = jnp.where(running, m.block_sum + energy, m.block_sum)
         block_count = m.block_count + running.astype(jnp.int32)
-        full = running & (block_count == window)
+        full = running & (block_count == m.window)
         mean = block_sum / jnp.maximum(block_count, 1)
-        drop = (m.previous_block_mean - mean) / num_spheres
-        settled = full & (drop <= tolerance) & ~jnp.isnan(m.previous_block_mean)
+        drop = (m.previous_block_mean - mean) / m.num_spheres
+        settled = full & (drop <= m.tolerance) & ~jnp.isnan(m.previous_block_mean)
         converged = converged | settled
         previous = jnp.where(full, mean, m.previous_block_mean)
-        m = m._replace(block_sum=jnp.where(full, 0.0, block_sum),
+        m = m._replace(block_sum=jnp.where(full, 0.0, block_sum).astype(m.block_sum.dtype),
                        block_count=jnp.where(full, 0, block_count), previous_block_mean=previous)
     else:
         csum = jnp.where(running, m.cumulative_sum + energy, m.cumulative_sum)
@@ -90,12 +152,12 @@ def _update(m: PourMonitorState, info, index, frozen_now, *, criterion, window, 
         prev = jnp.where(first, mean, m.previous_ratio_mean)
         check = running & (passes % 100 == 0) & (passes > 0)
         ratio = mean / prev
-        settled = check & (jnp.abs(ratio - 1.0) <= eps)
+        settled = check & (jnp.abs(ratio - 1.0) <= m.eps)
         converged = converged | settled
         m = m._replace(cumulative_sum=csum, cumulative_count=ccount,
                        previous_ratio_mean=jnp.where(check, mean, prev),
                        last_ratio=jnp.where(check, ratio, m.last_ratio))
-    converged = converged | (passes >= max_sweeps)
+    converged = converged | (passes >= m.max_sweeps)
     m = m._replace(converged=converged, passes=passes)
     return m, converged
 
@@ -104,30 +166,148 @@ def _frozen(m):
     return m.converged
 
 
-def pour_monitor(scene, *, criterion="plateau", window=500, tolerance=2e-4, eps=1e-6,
-                 fortran_mean=False, max_sweeps=100_000, initial_energy=None, batch=1):
-    """Build the in-scan convergence monitor and its initial state."""
-    if criterion not in ("plateau", "thesis"):
-        raise ValueError(f"criterion: must be 'plateau' or 'thesis', got {criterion!r}")
-    for name, value in (("window", window), ("max_sweeps", max_sweeps)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-            raise ValueError(f"{name}: expected an integer >= 1, got {value!r}")
-    for name, value in (("tolerance", tolerance), ("eps", eps)):
-        if not np.isfinite(value) or value < 0:
-            raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
-    monitor = run_lib.Monitor(
-        init=functools.partial(_init, initial_energy=0.0, dtype=scene.float_dtype),
-        update=functools.partial(_update, criterion=criterion, window=int(window),
-                                 tolerance=float(tolerance), eps=float(eps),
-                                 num_spheres=float(scene.num_spheres), fortran_mean=bool(fortran_mean),
-                                 max_sweeps=int(max_sweeps)),
+@functools.lru_cache(maxsize=None)
+def _monitor(family: str, fortran_mean: bool, dtype: str) -> run_lib.Monitor:
+    """One Monitor object per compiled variant (a static jit argument: equal settings must give
+    the *same* object, or every pour would recompile its chunk)."""
+    fdtype = jnp.float64 if dtype == "float64" else jnp.float32
+    return run_lib.Monitor(
+        init=functools.partial(_init, dtype=fdtype),
+        update=functools.partial(_update, criterion=family, fortran_mean=bool(fortran_mean)),
         frozen=_frozen,
     )
-    state = _init(batch, initial_energy=0.0 if initial_energy is None else initial_energy,
-                  dtype=scene.float_dtype)
+
+
+def _check_int(name, value, low=1):
+    arr = np.asarray(value)
+    if arr.dtype == bool or not np.issubdtype(arr.dtype, np.integer) or np.any(arr < low):
+        raise ValueError(f"{name}: expected an integer >= {low}, got {value!r}")
+    return arr
+
+
+def _check_number(name, value):
+    arr = np.asarray(value, np.float64)
+    if not np.all(np.isfinite(arr)) or np.any(arr < 0):
+        raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
+    return arr
+
+
+def pour_monitor(scene, *, criterion="plateau", window=500, tolerance=2e-4, eps=1e-6,
+                 fortran_mean=False, max_sweeps=100_000, initial_energy=None, batch=1,
+                 num_spheres=None, converged=None):
+    """Build the in-scan convergence monitor and its initial state.
+
+    ``window``, ``tolerance``, ``eps``, ``max_sweeps`` may be scalars or (B,) arrays (traced);
+    ``num_spheres`` defaults to the scene's N (pass each member's active count for padded
+    ensembles); ``converged`` optionally marks members that must not run at all.
+
+    Returns:
+        ``(monitor, monitor_state)``.
+    """
+    if criterion not in POUR_CRITERIA:
+        raise ValueError(f"criterion: must be one of {POUR_CRITERIA}, got {criterion!r}")
+    _check_int("window", window)
+    _check_int("max_sweeps", max_sweeps)
+    _check_number("tolerance", tolerance)
+    _check_number("eps", eps)
+    family = "thesis" if criterion == "thesis" else "plateau"
+    monitor = _monitor(family, bool(fortran_mean), scene.dtype)
+    if criterion == "passes":
+        tolerance = -np.inf
+    state = _init(batch, dtype=scene.float_dtype,
+                  initial_energy=0.0 if initial_energy is None else initial_energy,
+                  window=window, tolerance=tolerance, eps=eps, max_sweeps=max_sweeps,
+                  num_spheres=float(scene.num_spheres) if num_spheres is None else num_spheres,
+                  converged=False if converged is None else converged)
     return monitor, state
 
 
+# ----------------------------------------------------------------------------- helpers
+def _gravity(ens) -> np.ndarray:
+    if ens.defaults and "gravity_strength" in ens.defaults:
+        return np.asarray(ens.defaults["gravity_strength"], np.float64)
+    return np.full(ens.size, float(ens.scene.gravity_strength))
+
+
+def member_energies(ens) -> np.ndarray:
+    """(B,) potential energy ``U / (m_ref g d_ref)`` of each member (host, float64)."""
+    if not ens.scene.has_gravity:
+        return np.zeros(ens.size)
+    z = np.asarray(ens.state.positions, np.float64)[..., 2]
+    w = np.asarray(ens.weights, np.float64)
+    act = np.asarray(ens.state.active)
+    return _gravity(ens) * np.sum(np.where(act, w * z, 0.0), axis=-1)
+
+
+def member_packing_fractions(ens, **options) -> np.ndarray:
+    """(B,) bulk packing fraction of each member (NaN where the bed is too thin for a bulk region).
+
+    Uses :func:`hsjax.analysis.bulk_packing_fraction` with the members' own diameters and masks.
+    """
+    from .analysis import bulk_packing_fraction
+
+    scene = ens.scene
+    pos = np.asarray(ens.state.positions, np.float64)
+    diam = np.asarray(ens.diameters, np.float64)
+    act = np.asarray(ens.state.active)
+    out = np.full(ens.size, np.nan)
+    for b in range(ens.size):
+        try:
+            res = bulk_packing_fraction(pos[b], diam[b], np.asarray(scene.box, np.float64),
+                                        scene.periodic, act[b], **options)
+            out[b] = float(res.packing_fraction)
+        except ValueError:
+            pass
+    return out
+
+
+def _active_counts(ens) -> np.ndarray:
+    return np.asarray(ens.state.active).sum(axis=1).astype(np.float64)
+
+
+def merge_runs(results: Sequence[run_lib.RunResult], ens=None) -> run_lib.RunResult:
+    """One :class:`~hsjax.run.RunResult` from consecutive runs (infos concatenated)."""
+    results = [r for r in results if r is not None]
+    if not results:
+        if ens is None:
+            raise ValueError("merge_runs: nothing to merge")
+        infos = {k: np.zeros((0, ens.size)) for k in run_lib.SweepInfo._fields}
+        return run_lib.RunResult(ensemble=ens, infos=infos, sweeps=0, wall_time=0.0, trial_moves=0,
+                                 reruns=0)
+    infos = {k: np.concatenate([r.infos[k] for r in results]) for k in results[0].infos}
+    last = results[-1]
+    return run_lib.RunResult(ensemble=ens or last.ensemble, infos=infos,
+                             sweeps=sum(r.sweeps for r in results),
+                             wall_time=sum(r.wall_time for r in results),
+                             trial_moves=sum(r.trial_moves for r in results),
+                             reruns=sum(r.reruns for r in results), monitor_state=last.monitor_state)
+
+
+def _monitor_from(resume_monitor, scene):
+    if isinstance(resume_monitor, PourMonitorState):
+        return resume_monitor
+    return PourMonitorState(**{k: jnp.asarray(v) for k, v in dict(resume_monitor).items()})
+
+
+def _numpy_tree(tree):
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
+def _converged_postfix(m, infos):
+    del infos
+    conv = np.asarray(m.converged)
+    return {"settled": f"{int(conv.sum())}/{conv.size}"}
+
+
+def _default_chunk(criterion, window, max_sweeps):
+    if criterion == "plateau":
+        return int(np.max(window))
+    if criterion == "thesis":
+        return 500
+    return int(min(np.max(max_sweeps), max(np.max(window), 1), 500))
+
+
+# ----------------------------------------------------------------------------- pour
 @dataclasses.dataclass
 class PourResult:
     """Outcome of :func:`pour`.
@@ -136,17 +316,31 @@ class PourResult:
         run: the :class:`~hsjax.run.RunResult` (its ensemble holds the settled packings).
         passes: (B,) passes each member ran until it converged (or the cap).
         converged: (B,) whether the criterion (not the cap) ended the member's pour.
+        sweeps: sweeps the pour ran in total (including a resumed part).
     """
 
     run: run_lib.RunResult
     passes: np.ndarray
     converged: np.ndarray
+    sweeps: int = 0
 
 
 def pour(ens: run_lib.Ensemble, *, criterion="plateau", window=500, tolerance=2e-4, eps=1e-6,
          fortran_mean=False, max_sweeps=100_000, chunk=None, progress=False, callback=None,
-         warmup=False) -> PourResult:
+         warmup=False, resume=None, on_chunk=None) -> PourResult:
     """Settle every member until its convergence criterion fires (or ``max_sweeps``).
+
+    Args:
+        ens: the ensemble.
+        criterion: ``"plateau"``, ``"thesis"`` or ``"passes"`` (see the module docstring).
+        window, tolerance: plateau criterion (scalars or (B,)).
+        eps, fortran_mean: thesis criterion.
+        max_sweeps: per-member pass cap.
+        chunk: sweeps per jitted chunk (default: the window; 500 for the thesis criterion).
+        progress: progress bar (members settled, energy, acceptance).
+        callback: ``callback(ens, done, infos_chunk, monitor_state)`` between chunks.
+        resume: a position reported to ``on_chunk`` (continue an interrupted pour).
+        on_chunk: ``on_chunk(ens, infos_chunk, position)`` after every chunk.
 
     Raises:
         ValueError: if the scene has no gravity or no floor (nothing to settle onto).
@@ -155,27 +349,323 @@ def pour(ens: run_lib.Ensemble, *, criterion="plateau", window=500, tolerance=2e
     if not scene.has_gravity or not scene.has_floor:
         raise ValueError("pour: the scene needs gravity = true and a floor (periodic z = false)")
     batch = ens.size
-    from .metropolis import potential_energy
+    if resume is None:
+        from .metropolis import potential_energy
 
-    e0 = jax.vmap(lambda p, a, w: potential_energy(scene, p, a, w, scene.gravity_strength))(
-        ens.state.positions, ens.state.active, ens.weights)
-    monitor, mstate = pour_monitor(scene, criterion=criterion, window=window, tolerance=tolerance,
-                                   eps=eps, fortran_mean=fortran_mean, max_sweeps=max_sweeps,
-                                   initial_energy=e0, batch=batch)
+        e0 = jax.vmap(lambda p, a, w: potential_energy(scene, p, a, w, scene.gravity_strength))(
+            ens.state.positions, ens.state.active, ens.weights)
+        monitor, mstate = pour_monitor(scene, criterion=criterion, window=window, tolerance=tolerance,
+                                       eps=eps, fortran_mean=fortran_mean, max_sweeps=max_sweeps,
+                                       initial_energy=e0, batch=batch, num_spheres=_active_counts(ens))
+        start = 0
+    else:
+        monitor, _ = pour_monitor(scene, criterion=criterion, window=window, tolerance=tolerance,
+                                  eps=eps, fortran_mean=fortran_mean, max_sweeps=max_sweeps, batch=batch)
+        mstate = _monitor_from(resume["monitor"], scene)
+        start = int(resume["sweep"])
     if chunk is None:
-        chunk = int(window) if criterion == "plateau" else 500
+        chunk = _default_chunk(criterion, window, max_sweeps)
+    cap = int(np.max(max_sweeps))
+
+    def hook(e, done, infos, m):
+        if callback is not None:
+            callback(e, done, infos, m)
+        if on_chunk is not None:
+            on_chunk(e, infos, dict(sweep=int(done), monitor=_numpy_tree(m)))
+
     result = run_lib.run_sweeps(
-        ens, int(max_sweeps), chunk=chunk, monitor=monitor, monitor_state=mstate,
-        stop_fn=lambda m: bool(np.all(np.asarray(m.converged))), callback=callback,
-        progress=progress, description="pour", warmup=warmup)
+        ens, cap, chunk=int(chunk), start=start, monitor=monitor, monitor_state=mstate,
+        stop_fn=lambda m: bool(np.all(np.asarray(m.converged))), callback=hook,
+        progress=progress, description="pour", warmup=warmup, postfix_fn=_converged_postfix)
     m = result.monitor_state
     passes = np.asarray(m.passes)
-    converged = np.asarray(m.converged) & (passes < max_sweeps)
-    return PourResult(run=result, passes=passes, converged=converged)
+    converged = np.asarray(m.converged) & (passes < np.asarray(m.max_sweeps))
+    if criterion == "passes":
+        converged = np.zeros_like(converged)
+    return PourResult(run=result, passes=passes, converged=converged, sweeps=start + result.sweeps)
 
 
+# ----------------------------------------------------------------------------- shake
+@dataclasses.dataclass
+class ShakeResult:
+    """Outcome of :func:`shake` (C = cycles run, B = members).
+
+    Attributes:
+        run: all cycles' sweeps as one :class:`~hsjax.run.RunResult` (this call's part).
+        cycles: C.
+        amplitude: (B,) lift per cycle [length].
+        passes: (C, B) passes of each cycle (0 where the member had stopped shaking).
+        lifted_energy: (C, B) energy just after the lift, e(1) [m_ref g d_ref].
+        energy: (C, B) energy after settling [m_ref g d_ref].
+        packing_fraction: (C + 1, B) bulk packing fraction before shaking (row 0) and after each
+            cycle (NaN where the bed is too thin for a bulk region).
+        shaken: (C, B) whether the member was shaken in that cycle.
+        stalled: (B,) members stopped because their packing fraction stopped rising.
+        frames: (C, B, N, 3) positions after each cycle.
+        sweeps: (C,) sweeps each cycle ran (the slowest member's passes, whole chunks).
+    """
+
+    run: run_lib.RunResult
+    cycles: int
+    amplitude: np.ndarray
+    passes: np.ndarray
+    lifted_energy: np.ndarray
+    energy: np.ndarray
+    packing_fraction: np.ndarray
+    shaken: np.ndarray
+    stalled: np.ndarray
+    frames: np.ndarray
+    sweeps: np.ndarray
+
+    def records(self) -> list:
+        """Per-cycle records as JSON-friendly dicts (one per cycle, lists over members)."""
+        out = []
+        for c in range(self.cycles):
+            out.append(dict(cycle=c + 1, passes=self.passes[c].tolist(),
+                            lifted_energy=[None if np.isnan(v) else float(v) for v in self.lifted_energy[c]],
+                            energy=self.energy[c].tolist(),
+                            bulk_packing_fraction=[None if np.isnan(v) else float(v)
+                                                   for v in self.packing_fraction[c + 1]],
+                            shaken=self.shaken[c].tolist()))
+        return out
+
+
+_SHAKE_RECORDS = ("passes", "lifted_energy", "energy", "packing_fraction", "shaken", "frames", "sweeps")
+
+
+def shake(ens: run_lib.Ensemble, *, amplitude=None, cycles: int = 10, passes: Optional[int] = None,
+          criterion="plateau", window=500, tolerance=2e-4, eps=1e-6, fortran_mean=False,
+          max_sweeps=40_000, stop_when_stalled: bool = False, min_rise: float = 0.0,
+          patience: int = 1, chunk=None, progress=False, callback=None, resume=None,
+          on_chunk=None, packing_options: Optional[dict] = None) -> ShakeResult:
+    """Tap the packings: lift every active sphere by ``amplitude``, resettle, repeat.
+
+    Args:
+        ens: the ensemble (normally a poured bed).
+        amplitude: lift per cycle [length], scalar or (B,); default each member's largest active
+            diameter / 6 (the thesis: d/6 to d/3).
+        cycles: maximum number of cycles.
+        passes: a fixed number of passes per cycle (criterion ``"passes"``); default: settle with
+            the pour rule (``criterion``, ``window``, ``tolerance``, ``eps``, ``max_sweeps``) per
+            member, inside the scan.
+        stop_when_stalled: also stop a member once its bulk packing fraction has risen by no more
+            than ``min_rise`` for ``patience`` consecutive cycles (it is then frozen).
+        chunk: sweeps per jitted chunk (as :func:`pour`).
+        progress: progress bar per cycle.
+        callback: ``callback(ens, done, infos_chunk, monitor_state)`` between chunks.
+        resume, on_chunk: see the module docstring.
+        packing_options: keyword arguments of :func:`hsjax.analysis.bulk_packing_fraction`.
+
+    Raises:
+        ValueError: for a scene with a ceiling (a lift needs a free top), without gravity or
+            floor, or when ``stop_when_stalled`` is asked for a bed too thin for a bulk region.
+    """
+    scene = ens.scene
+    if scene.has_ceiling:
+        raise ValueError(f"shake: the scene has a ceiling at z = {float(scene.ceiling_height):g}; a shake "
+                         "lifts every sphere rigidly and needs a free top (set ceiling = false)")
+    if not scene.has_gravity or not scene.has_floor:
+        raise ValueError("shake: the scene needs gravity = true and a floor (periodic z = false)")
+    cycles = int(_check_int("cycles", cycles, low=1))
+    patience = int(_check_int("patience", patience, low=1))
+    if passes is not None:
+        criterion, max_sweeps = "passes", int(_check_int("passes", passes, low=1))
+    batch = ens.size
+    act = np.asarray(ens.state.active)
+    if amplitude is None:
+        diam = np.asarray(ens.diameters, np.float64)
+        amplitude = np.array([diam[b][act[b]].max() if act[b].any() else 0.0 for b in range(batch)]) / 6.0
+    amplitude = np.broadcast_to(np.asarray(amplitude, np.float64), (batch,)).copy()
+    if not np.all(np.isfinite(amplitude)) or np.any(amplitude <= 0):
+        raise ValueError(f"amplitude: expected a finite lift > 0 [length], got {amplitude.tolist()}")
+    monitor, _ = pour_monitor(scene, criterion=criterion, window=window, tolerance=tolerance, eps=eps,
+                              fortran_mean=fortran_mean, max_sweeps=max_sweeps, batch=batch)
+    if chunk is None:
+        chunk = _default_chunk(criterion, window, max_sweeps)
+    cap = int(np.max(max_sweeps))
+    packing_options = dict(packing_options or {})
+    gravity = _gravity(ens)
+    lift_energy = gravity * amplitude * np.sum(np.where(act, np.asarray(ens.weights, np.float64), 0.0), axis=1)
+
+    if resume is None:
+        records = {k: [] for k in _SHAKE_RECORDS}
+        phi0 = member_packing_fractions(ens, **packing_options)
+        stalled = np.zeros(batch, bool)
+        flat_count = np.zeros(batch, np.int64)
+        cycle, inner = 0, None
+    else:
+        records = {k: [np.asarray(v) for v in resume["records"][k]] for k in _SHAKE_RECORDS}
+        phi0 = np.asarray(resume["phi0"], np.float64)
+        stalled = np.asarray(resume["stalled"], bool).copy()
+        flat_count = np.asarray(resume["flat_count"], np.int64).copy()
+        cycle, inner = int(resume["cycle"]), resume
+    if stop_when_stalled and np.any(np.isnan(phi0)):
+        raise ValueError("shake: stop_when_stalled needs a bulk packing fraction, but the bed of member(s) "
+                         f"{np.nonzero(np.isnan(phi0))[0].tolist()} is too thin for a bulk region "
+                         "(3 d above the floor to 2 d below the top); shake a fixed number of cycles")
+    runs = []
+
+    def position(c, done, m, lifted):
+        return dict(cycle=c, sweep=int(done), monitor=_numpy_tree(m), lifted_energy=lifted,
+                    records={k: [np.asarray(v) for v in vs] for k, vs in records.items()},
+                    phi0=phi0, stalled=stalled.copy(), flat_count=flat_count.copy())
+
+    while cycle < cycles and not stalled.all():
+        if inner is not None:
+            mstate, start = _monitor_from(inner["monitor"], scene), int(inner["sweep"])
+            lifted_energy = np.asarray(inner["lifted_energy"], np.float64)
+            inner = None
+        else:
+            # e(1): the energy after the lift (the lift itself happens inside the first sweep)
+            lifted_energy = member_energies(ens) + np.where(stalled, 0.0, lift_energy)
+            _, mstate = pour_monitor(scene, criterion=criterion, window=window, tolerance=tolerance,
+                                     eps=eps, fortran_mean=fortran_mean, max_sweeps=max_sweeps,
+                                     initial_energy=lifted_energy, batch=batch,
+                                     num_spheres=_active_counts(ens), converged=stalled)
+            start = 0
+        shaken = ~stalled
+        lift_now = np.where(shaken, amplitude, 0.0)
+
+        def table_fn(first, length, lift_now=lift_now, frozen=stalled.copy()):
+            lift = np.zeros((length, batch))
+            if first == 0:
+                lift[0] = lift_now
+            return run_lib.member_table(ens, length, lift=lift, frozen=np.broadcast_to(frozen, (length, batch)))
+
+        def hook(e, done, infos, m, c=cycle, lifted=lifted_energy):
+            if callback is not None:
+                callback(e, done, infos, m)
+            if on_chunk is not None:
+                on_chunk(e, infos, position(c, done, m, lifted))
+
+        res = run_lib.run_sweeps(
+            ens, cap, chunk=int(chunk), start=start, table_fn=table_fn, monitor=monitor,
+            monitor_state=mstate, stop_fn=lambda m: bool(np.all(np.asarray(m.converged))),
+            callback=hook, progress=progress, description=f"shake {cycle + 1}/{cycles}",
+            postfix_fn=_converged_postfix)
+        ens = res.ensemble
+        runs.append(res)
+        m = res.monitor_state
+        phi = member_packing_fractions(ens, **packing_options)
+        previous = phi0 if not records["packing_fraction"] else records["packing_fraction"][-1]
+        records["passes"].append(np.where(shaken, np.asarray(m.passes), 0))
+        records["lifted_energy"].append(np.where(shaken, lifted_energy, np.nan))
+        records["energy"].append(member_energies(ens))
+        records["packing_fraction"].append(phi)
+        records["shaken"].append(shaken.copy())
+        records["frames"].append(np.asarray(ens.state.positions))
+        records["sweeps"].append(np.asarray(start + res.sweeps))
+        if stop_when_stalled:
+            flat = shaken & ~(phi - previous > min_rise)
+            flat_count = np.where(flat, flat_count + 1, np.where(shaken, 0, flat_count))
+            stalled = stalled | (flat_count >= patience)
+        cycle += 1
+    rec = {k: np.stack(v) if v else None for k, v in records.items()}
+    n_cycles = len(records["passes"])
+    empty = np.zeros((0, batch))
+    return ShakeResult(
+        run=merge_runs(runs, ens),
+        cycles=n_cycles,
+        amplitude=amplitude,
+        passes=rec["passes"] if n_cycles else empty.astype(int),
+        lifted_energy=rec["lifted_energy"] if n_cycles else empty,
+        energy=rec["energy"] if n_cycles else empty,
+        packing_fraction=np.concatenate([phi0[None], rec["packing_fraction"]]) if n_cycles else phi0[None],
+        shaken=rec["shaken"] if n_cycles else empty.astype(bool),
+        stalled=stalled,
+        frames=rec["frames"] if n_cycles else np.zeros((0,) + tuple(ens.state.positions.shape)),
+        sweeps=rec["sweeps"] if n_cycles else np.zeros(0, int),
+    )
+
+
+# ----------------------------------------------------------------------------- anneal
+@dataclasses.dataclass
+class AnnealResult:
+    """Outcome of :func:`anneal`.
+
+    Attributes:
+        run: the :class:`~hsjax.run.RunResult` (this call's part).
+        schedules: the K schedules.
+        members: (B,) index of the schedule each member followed.
+        temperatures: (S, B) the ``T*`` table the members ran.
+    """
+
+    run: run_lib.RunResult
+    schedules: list
+    members: np.ndarray
+    temperatures: np.ndarray
+
+
+def schedule_members(batch: int, num_schedules: int, members=None) -> np.ndarray:
+    """(B,) schedule index of each member: equal consecutive groups unless ``members`` is given."""
+    if members is not None:
+        members = np.asarray(members)
+        if members.shape != (batch,) or members.min() < 0 or members.max() >= num_schedules:
+            raise ValueError(f"members: expected {batch} schedule indices in [0, {num_schedules})")
+        return members.astype(np.int64)
+    if batch % num_schedules:
+        raise ValueError(f"schedules: {num_schedules} schedules need a number of members that is a multiple "
+                         f"of {num_schedules} (replicas per schedule), got {batch} members")
+    return np.repeat(np.arange(num_schedules), batch // num_schedules)
+
+
+def anneal(ens: run_lib.Ensemble, schedules, *, members=None, chunk: int = 500, progress=False,
+           callback=None, resume=None, on_chunk=None) -> AnnealResult:
+    """Run every member along its temperature schedule.
+
+    Args:
+        ens: the ensemble; its scene must be thermal (``thermal = true``) unless every T* is 0.
+        schedules: one schedule (all members) or a list of K (member b follows
+            ``schedules[members[b]]``; default K equal consecutive groups). Each is a
+            :class:`~hsjax.schedules.Schedule`, a dict or a string (:func:`hsjax.schedules.parse`).
+            All must have the same length.
+        members: optional (B,) schedule index per member.
+        chunk: sweeps per jitted chunk.
+        progress, callback, resume, on_chunk: as :func:`pour`.
+
+    Raises:
+        ValueError: for an athermal scene with a T* > 0, or schedules of unequal lengths.
+    """
+    scene = ens.scene
+    if isinstance(schedules, (schedules_lib.Schedule, str, dict)):
+        schedules = [schedules]
+    schedules = [schedules_lib.from_dict(s) for s in schedules]
+    if not schedules:
+        raise ValueError("schedules: expected at least one schedule")
+    members = schedule_members(ens.size, len(schedules), members)
+    table = schedules_lib.member_table(schedules, members)
+    if not scene.thermal and np.any(table > 0):
+        raise ValueError("anneal: the scene is athermal (compiled without acceptance randomness); build it "
+                         "with thermal = true to run temperatures > 0 (and anneal down to T* = 0)")
+    total = table.shape[0]
+    start = 0 if resume is None else int(resume["sweep"])
+
+    def table_fn(first, length):
+        rows = np.minimum(np.arange(first, first + length), total - 1)
+        return run_lib.member_table(ens, length, temperature=table[rows])
+
+    def hook(e, done, infos, m):
+        if callback is not None:
+            callback(e, done, infos, m)
+        if on_chunk is not None:
+            on_chunk(e, infos, dict(sweep=int(done)))
+
+    done_box = [start]
+
+    def postfix(m, infos):
+        done_box[0] += infos["accepted"].shape[0]
+        row = table[min(done_box[0], total) - 1]
+        return {"T*": f"{row.min():.3g}" + (f"..{row.max():.3g}" if row.max() > row.min() else "")}
+
+    result = run_lib.run_sweeps(ens, total, chunk=int(chunk), start=start, table_fn=table_fn,
+                                callback=hook, progress=progress, description="anneal",
+                                postfix_fn=postfix)
+    return AnnealResult(run=result, schedules=schedules, members=members, temperatures=table)
+
+
+# ----------------------------------------------------------------------------- sample
 def sample(ens: run_lib.Ensemble, sweeps: int, *, equilibrate: int = 0, every: int = 100,
-           progress=False, callback=None):
+           progress=False, callback=None, resume=None, on_chunk=None):
     """Equilibrate, then record configurations every ``every`` sweeps.
 
     Returns:
@@ -186,25 +676,42 @@ def sample(ens: run_lib.Ensemble, sweeps: int, *, equilibrate: int = 0, every: i
             raise ValueError(f"{name}: expected an integer >= 0, got {value!r}")
     if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1:
         raise ValueError(f"every: expected an integer >= 1, got {every!r}")
-    infos = []
-    if equilibrate:
-        eq = run_lib.run_sweeps(ens, int(equilibrate), chunk=min(int(every), int(equilibrate)) if every <= equilibrate else int(equilibrate),
-                                progress=progress, description="equilibrate")
-        ens = eq.ensemble
-        infos.append(eq)
+    phase, start = 0, 0
     samples, sample_sweeps = [], []
+    if resume is not None:
+        phase, start = int(resume["phase"]), int(resume["sweep"])
+        samples = [np.asarray(x) for x in resume["samples"]]
+        sample_sweeps = [int(v) for v in np.asarray(resume["sample_sweeps"]).ravel()]
+
+    def position(ph, done):
+        # a list of the (B, N, 3) samples (references, not a copy: positions are made every chunk)
+        return dict(phase=ph, sweep=int(done), samples=list(samples),
+                    sample_sweeps=np.asarray(sample_sweeps, np.int64))
+
+    runs = []
+    if equilibrate and phase == 0:
+        def eq_hook(e, done, infos, m):
+            if on_chunk is not None:
+                on_chunk(e, infos, position(0, done))
+
+        eq = run_lib.run_sweeps(ens, int(equilibrate), chunk=min(int(every), int(equilibrate)),
+                                start=start, callback=eq_hook, progress=progress, description="equilibrate")
+        ens = eq.ensemble
+        runs.append(eq)
+        start = 0
+    phase = 1
 
     def record(e, done, infos_chunk, mstate):
         samples.append(np.asarray(e.state.positions))
         sample_sweeps.append(int(equilibrate) + done)
         if callback is not None:
             callback(e, done, infos_chunk, mstate)
+        if on_chunk is not None:
+            on_chunk(e, infos_chunk, position(1, done))
 
-    result = run_lib.run_sweeps(ens, int(sweeps), chunk=int(every), callback=record, progress=progress,
-                                description="sample")
-    if infos:
-        result.infos = {k: np.concatenate([infos[0].infos[k], result.infos[k]]) for k in result.infos}
-        result.wall_time += infos[0].wall_time
-        result.trial_moves += infos[0].trial_moves
+    result = run_lib.run_sweeps(ens, int(sweeps), chunk=int(every), start=start, callback=record,
+                                progress=progress, description="sample")
+    runs.append(result)
+    result = merge_runs(runs, result.ensemble)
     stack = np.stack(samples, axis=1) if samples else np.zeros((ens.size, 0, ens.scene.num_spheres, 3))
     return result, stack, np.asarray(sample_sweeps)

@@ -20,6 +20,7 @@ the requested total are run frozen (they change nothing).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import sys
 import time
@@ -47,7 +48,9 @@ __all__ = [
     "Monitor",
     "RunResult",
     "make_ensemble",
+    "member_table",
     "params_table",
+    "select_members",
     "run_chunk",
     "run_sweeps",
     "TRACE_COUNTER",
@@ -72,6 +75,10 @@ class Ensemble:
         member_keys: (B,) keys.
         diameters, weights: (B, N) per-member arrays.
         independent_orders: sequential strategy only: per-member visiting orders.
+        defaults: optional per-member sweep parameters, a dict with any of ``temperature``,
+            ``max_move``, ``gravity_strength`` mapping to (B,) arrays; they replace the scene's
+            values in every table built by :func:`member_table` (padded size scans give each
+            member its own ``delta``).
     """
 
     scene: object
@@ -83,14 +90,42 @@ class Ensemble:
     diameters: jax.Array
     weights: jax.Array
     independent_orders: bool = False
+    defaults: Optional[dict] = None
 
     @property
     def size(self) -> int:
         return int(self.state.positions.shape[0])
 
 
+@functools.partial(jax.jit, static_argnames=("spec",))
+def _build_lists(scene, positions, active, diameters, *, spec):
+    return jax.vmap(lambda p, a, d: nbr_lib.build(scene, p, a, spec, d))(positions, active, diameters)
+
+
+def _ensemble_init(scene, positions, active, diameters):
+    """:func:`hsjax.metropolis.ensemble_init` with a module-level jitted list builder.
+
+    ``ensemble_init`` jits a fresh lambda on every call, so every new ensemble recompiled the
+    neighbour-list builder (about 2.5 s on CPU); this one compiles once per (scene statics,
+    capacity, batch size). The state is the same.
+    """
+    dtype = scene.float_dtype
+    pos = jnp.asarray(positions, dtype)
+    batch = pos.shape[0]
+    if active is None:
+        act = jnp.ones((batch, scene.num_spheres), bool)
+    else:
+        act = jnp.broadcast_to(jnp.asarray(active, bool), (batch, scene.num_spheres))
+    diam = jnp.broadcast_to(jnp.asarray(diameters, dtype), (batch, scene.num_spheres))
+    spec = nbr_lib.allocate(scene, np.asarray(pos), np.asarray(act), diameters=np.asarray(diam))
+    neighbours, error = _build_lists(scene, pos, act, diam, spec=spec)
+    state = PackingState(positions=pos, active=act, neighbours=neighbours, reference_positions=pos,
+                         sweep=jnp.zeros((batch,), jnp.int32), error=error)
+    return state, spec
+
+
 def make_ensemble(scene, positions, *, seed=0, active=None, order_key=None, member_keys=None,
-                  diameters=None, masses=None, independent_orders=False) -> Ensemble:
+                  diameters=None, masses=None, independent_orders=False, defaults=None) -> Ensemble:
     """Build an :class:`Ensemble` from (B, N, 3) start positions.
 
     Args:
@@ -100,6 +135,7 @@ def make_ensemble(scene, positions, *, seed=0, active=None, order_key=None, memb
         active: optional (B, N) mask of real (non-padding) spheres.
         order_key, member_keys: explicit keys (to rerun one member of an ensemble alone).
         diameters, masses: optional (B, N) per-member values (padded size scans).
+        defaults: optional per-member sweep parameters (see :class:`Ensemble`).
     """
     pos = np.asarray(positions)
     if pos.ndim == 2:
@@ -113,10 +149,58 @@ def make_ensemble(scene, positions, *, seed=0, active=None, order_key=None, memb
         if mkeys.ndim == 0:
             mkeys = mkeys[None]
     d, w = mp.member_arrays(scene, batch, diameters, masses)
-    state, spec = mp.ensemble_init(scene, pos, active, diameters=d)
+    state, spec = _ensemble_init(scene, pos, active, d)
     capacity = mp.checkerboard_capacity(scene, pos) if scene.strategy == "checkerboard" else 0
     return Ensemble(scene=scene, state=state, spec=spec, cell_capacity=capacity, order_key=okey,
-                    member_keys=mkeys, diameters=d, weights=w, independent_orders=independent_orders)
+                    member_keys=mkeys, diameters=d, weights=w, independent_orders=independent_orders,
+                    defaults=_check_defaults(scene, batch, defaults))
+
+
+def select_members(ens: Ensemble, members) -> Ensemble:
+    """The sub-ensemble of the given members (same keys, state, sweep counters and lists).
+
+    ``select_members(ens, [b])`` runs member ``b`` alone and reproduces it bit for bit (the
+    sequential strategy's visiting order comes from the shared order key).
+    """
+    idx = np.atleast_1d(np.asarray(members, np.int64))
+    take = lambda v: jnp.asarray(v)[idx]  # noqa: E731
+    defaults = None if ens.defaults is None else {k: np.asarray(v)[idx] for k, v in ens.defaults.items()}
+    return dataclasses.replace(ens, state=jax.tree_util.tree_map(take, ens.state),
+                               member_keys=take(ens.member_keys), diameters=take(ens.diameters),
+                               weights=take(ens.weights), defaults=defaults)
+
+
+DEFAULT_KEYS = ("temperature", "max_move", "gravity_strength")
+
+
+def _check_defaults(scene, batch, defaults):
+    if defaults is None:
+        return None
+    unknown = set(defaults) - set(DEFAULT_KEYS)
+    if unknown:
+        raise ValueError(f"defaults: unknown key(s) {sorted(unknown)}; allowed {list(DEFAULT_KEYS)}")
+    out = {}
+    for key, value in defaults.items():
+        arr = np.broadcast_to(np.asarray(value, np.float64), (batch,))
+        if not np.all(np.isfinite(arr)) or np.any(arr < 0):
+            raise ValueError(f"defaults.{key}: expected finite values >= 0")
+        out[key] = arr.copy()
+    if "max_move" in out:
+        limit = float(scene.max_move) * (1 + 1e-6)
+        if np.any(out["max_move"] <= 0) or np.any(out["max_move"] > limit):
+            raise ValueError(f"defaults.max_move: each member's delta must be in (0, {float(scene.max_move):g}] "
+                             "(the scene's max_move sized the neighbour skin)")
+    return out
+
+
+def member_table(ens: Ensemble, length: int, **columns) -> SweepParams:
+    """A (length, B) table with the ensemble's per-member defaults, overridden by ``columns``.
+
+    Each column may be a scalar, (B,), (length,) or (length, B) (see :func:`params_table`).
+    """
+    values = dict(ens.defaults or {})
+    values.update({k: v for k, v in columns.items() if v is not None})
+    return params_table(ens.scene, ens.size, length, **values)
 
 
 def params_table(scene, batch: int, num_sweeps: int, *, temperature=None, max_move=None,
@@ -199,7 +283,7 @@ class RunResult:
         ensemble: the ensemble after the run (its ``state`` is the final state).
         infos: dict of per-sweep arrays, each (S, B): accepted, attempted, potential_energy,
             z_min, z_max, rebuilt.
-        sweeps: sweeps run (S).
+        sweeps: sweeps run by this call (S; excludes a resumed run's ``start``).
         wall_time: seconds spent in chunks (compile excluded when ``warmup=True``).
         trial_moves: total trial moves attempted (active, non-frozen).
         reruns: chunks rerun after an overflow.
@@ -229,8 +313,7 @@ def _regrow(ens: Ensemble, error: int) -> Ensemble:
     if error & ERROR_CELL_OVERFLOW and ens.scene.strategy == "checkerboard":
         cell_capacity = min(n, int(math.ceil(cell_capacity * 1.5)) + 1)
     state = ens.state
-    neighbours, build_error = jax.jit(jax.vmap(lambda p, a, d: nbr_lib.build(ens.scene, p, a, spec, d)))(
-        state.positions, state.active, ens.diameters)
+    neighbours, build_error = _build_lists(ens.scene, state.positions, state.active, ens.diameters, spec=spec)
     state = state._replace(neighbours=neighbours, reference_positions=state.positions,
                            error=(state.error & ~OVERFLOW_BITS) | build_error)
     return dataclasses.replace(ens, state=state, spec=spec, cell_capacity=cell_capacity)
@@ -242,6 +325,7 @@ def run_sweeps(
     *,
     chunk: int = 200,
     table_fn: Optional[Callable[[int, int], SweepParams]] = None,
+    start: int = 0,
     monitor: Optional[Monitor] = None,
     monitor_state=None,
     stop_fn: Optional[Callable] = None,
@@ -250,6 +334,7 @@ def run_sweeps(
     description: str = "sweeps",
     warmup: bool = False,
     max_reruns: int = 20,
+    postfix_fn: Optional[Callable] = None,
 ) -> RunResult:
     """Run ``num_sweeps`` sweeps of the ensemble in chunks of ``chunk``.
 
@@ -258,12 +343,18 @@ def run_sweeps(
         num_sweeps: sweeps to run (rounded up to whole chunks; surplus sweeps are frozen).
         chunk: sweeps per jitted chunk (constant, so one compilation).
         table_fn: ``table_fn(start, length) -> SweepParams (length, B)``; default: the scene's
-            values for every sweep.
+            values (or the ensemble's per-member ``defaults``) for every sweep.
+        start: sweeps of this run already done (a resumed run): the loop starts there, so the
+            tables and the trace continue where they stopped; the RNG stream continues from the
+            state's own sweep counter. ``num_sweeps`` stays the run's total.
         monitor, monitor_state: optional in-scan monitor (see :class:`Monitor`).
-        stop_fn: ``stop_fn(monitor_state) -> bool`` checked between chunks to end early.
+        stop_fn: ``stop_fn(monitor_state) -> bool`` checked between chunks to end early (and
+            before the first chunk, so a resumed run that had already stopped runs nothing).
         callback: ``callback(ens, done, infos_chunk, monitor_state)`` between chunks.
         progress: show a tqdm progress bar on stderr.
         warmup: compile on a throw-away copy first so ``wall_time`` excludes compilation.
+        postfix_fn: ``postfix_fn(monitor_state, infos_chunk) -> dict`` of extra progress-bar
+            fields (for example members converged).
 
     Raises:
         RuntimeError: on a non-finite coordinate, or overflow persisting after ``max_reruns``.
@@ -272,34 +363,40 @@ def run_sweeps(
         raise ValueError(f"num_sweeps: expected an integer >= 0, got {num_sweeps!r}")
     if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise ValueError(f"chunk: expected an integer >= 1, got {chunk!r}")
+    if isinstance(start, bool) or not isinstance(start, (int, np.integer)) or not 0 <= start <= num_sweeps:
+        raise ValueError(f"start: expected an integer in [0, num_sweeps = {num_sweeps}], got {start!r}")
+    first_sweep = int(start)
     scene = ens.scene
     batch = ens.size
     if table_fn is None:
-        def table_fn(start, length):
-            return params_table(scene, batch, length)
+        def table_fn(first, length):
+            return member_table(ens, length)
     if monitor is not None and monitor_state is None:
         monitor_state = monitor.init(batch)
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=num_sweeps, desc=description, file=sys.stderr, leave=False,
+        bar = tqdm(total=num_sweeps, initial=first_sweep, desc=description, file=sys.stderr, leave=False,
                    disable=not sys.stderr.isatty() and progress != "always")
-    done, reruns, wall, trials = 0, 0, 0.0, 0
+    done, reruns, wall, trials = first_sweep, 0, 0.0, 0
     collected = []
-    if warmup and num_sweeps > 0:
-        table = table_fn(0, chunk)
-        jax.block_until_ready(run_chunk(ens, table, monitor, monitor_state, 0))
-    while done < num_sweeps:
+    if warmup and num_sweeps > done:
+        table = table_fn(done, chunk)
+        jax.block_until_ready(run_chunk(ens, table, monitor, monitor_state, done))
+    # A resumed run whose monitor had already stopped it runs nothing (running a frozen chunk
+    # would still advance the sweep counter and shift every later random number).
+    stopped = stop_fn is not None and monitor_state is not None and bool(stop_fn(monitor_state))
+    while done < num_sweeps and not stopped:
         length = chunk
         table = table_fn(done, length)
         if done + length > num_sweeps:
             surplus = jnp.arange(length) >= (num_sweeps - done)
             table = table._replace(frozen=table.frozen | surplus[:, None])
-        start = time.perf_counter()
+        tick = time.perf_counter()
         state, new_mstate, infos = run_chunk(ens, table, monitor, monitor_state, done)
         error = int(np.bitwise_or.reduce(np.asarray(state.error)))
-        elapsed = time.perf_counter() - start
+        elapsed = time.perf_counter() - tick
         if error & OVERFLOW_BITS:
             reruns += 1
             if reruns > max_reruns:
@@ -322,8 +419,11 @@ def run_sweeps(
         if bar is not None:
             bar.update(keep)
             acc = infos_np["accepted"].sum() / max(1, infos_np["attempted"].sum())
-            bar.set_postfix(energy=f"{float(infos_np['potential_energy'][-1].mean()):.5g}",
-                            acceptance=f"{acc:.3f}")
+            fields = dict(energy=f"{float(infos_np['potential_energy'][-1].mean()):.5g}",
+                          acceptance=f"{acc:.3f}")
+            if postfix_fn is not None:
+                fields.update(postfix_fn(monitor_state, infos_np))
+            bar.set_postfix(**fields)
         if callback is not None:
             callback(ens, done, infos_np, monitor_state)
         if stop_fn is not None and stop_fn(monitor_state):
@@ -334,5 +434,5 @@ def run_sweeps(
         infos_all = {k: np.concatenate([c[k] for c in collected]) for k in collected[0]}
     else:
         infos_all = {k: np.zeros((0, batch)) for k in SweepInfo._fields}
-    return RunResult(ensemble=ens, infos=infos_all, sweeps=done, wall_time=wall, trial_moves=trials,
+    return RunResult(ensemble=ens, infos=infos_all, sweeps=done - first_sweep, wall_time=wall, trial_moves=trials,
                      reruns=reruns, monitor_state=monitor_state)

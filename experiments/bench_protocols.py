@@ -1,0 +1,191 @@
+"""Benchmark of the protocols and the batched studies (hsjax.protocols, hsjax.studies).
+
+1. The thesis pour: N = 1000, d = 0.3, 3 x 3 floor, insertion height 5, delta = d/6, athermal,
+   to convergence (plateau criterion, window 500 sweeps, tolerance 1e-3 d per sphere, the CLI's
+   defaults) or the pass cap.
+2. 10 shake cycles of that bed, lift d/6, each cycle settled by the same rule (at most 40,000
+   passes per cycle, the thesis's; 500 in the reduced mode).
+3. A schedule sweep: K = 4 schedules x R = 2 replicas of the thesis's anneal system (N = 64,
+   d = 0.75) as one ensemble of 8, against the same 8 members run one by one (``select_members``,
+   same keys: the same trajectories).
+4. The system-size scan (N = 64/125/216/343/1000, d = 0.75/0.55/0.45/0.40/0.3, same box) as one
+   padded ensemble, against the same systems run one by one as their own (unpadded) scenes.
+
+Times are sampling wall times after compilation (every timed call is preceded by a compiled
+warm-up of the same shapes), except the "incl. compile" column of the comparisons, which adds the
+compilation each approach needs (one program for a batch, one per distinct scene one by one).
+
+Usage::
+
+    python3 experiments/bench_protocols.py            # full (minutes to hours on a CPU)
+    python3 experiments/bench_protocols.py --reduced  # quick: pour capped at 5,000 passes, cycles at
+                                                      # 500, shorter studies (override with the flags)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import jax
+import numpy as np
+
+from hsjax import initial, protocols, run, schedules, studies
+from hsjax.scene import Scene, thesis_scene
+
+
+def _timed(fn):
+    """``(result, seconds)``; the drivers copy every chunk's infos to the host, so a returned
+    result is complete."""
+    start = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - start
+
+
+def bench_pour_and_shake(args):
+    scene = thesis_scene()
+    start = initial.random_insertion(scene, 0)[None]
+    ens = run.make_ensemble(scene, start, seed=0)
+    window = 500
+    chunk = 100 if args.reduced else window
+    # compile on the same shapes (a 1-chunk pour), then time the real one
+    t0 = time.perf_counter()
+    protocols.pour(ens, window=window, tolerance=1e-3, max_sweeps=chunk, chunk=chunk)
+    compile_s = time.perf_counter() - t0
+    cap = args.pour_cap
+    t0 = time.perf_counter()
+    poured = protocols.pour(ens, window=window, tolerance=1e-3, max_sweeps=cap, chunk=chunk)
+    pour_s = time.perf_counter() - t0
+    bed = poured.run.ensemble
+    phi = protocols.member_packing_fractions(bed)
+    out = dict(pour=dict(n=1000, passes=int(poured.passes[0]), converged=bool(poured.converged[0]),
+                         cap=cap, wall_s=pour_s, compile_and_first_chunk_s=compile_s,
+                         seconds_per_sweep=pour_s / max(poured.sweeps, 1),
+                         trial_moves_per_s=poured.run.trial_moves / pour_s,
+                         bulk_packing_fraction=float(phi[0])))
+    t0 = time.perf_counter()
+    shaken = protocols.shake(bed, cycles=10, window=window, tolerance=1e-3, max_sweeps=args.cycle_cap,
+                             chunk=chunk)
+    shake_s = time.perf_counter() - t0
+    out["shake"] = dict(cycles=10, amplitude=0.05, passes=shaken.passes[:, 0].tolist(), wall_s=shake_s,
+                        cycle_cap=args.cycle_cap, sweeps=int(np.sum(shaken.sweeps)),
+                        seconds_per_sweep=shake_s / max(int(np.sum(shaken.sweeps)), 1),
+                        bulk_packing_fraction=[round(float(v), 4) for v in shaken.packing_fraction[:, 0]])
+    return out
+
+
+def _compare(batch_fn, single_fns, members, trial_moves):
+    """Time a batched call and the same members one by one (after compiled warm-ups)."""
+    t0 = time.perf_counter()
+    batch_fn(warm=True)
+    batch_compile = time.perf_counter() - t0
+    _, batch_s = _timed(lambda: batch_fn(warm=False))
+    single_s, single_compile = 0.0, 0.0
+    for fn in single_fns:
+        t0 = time.perf_counter()
+        fn(warm=True)
+        single_compile += time.perf_counter() - t0
+        _, dt = _timed(lambda: fn(warm=False))
+        single_s += dt
+    return dict(members=members, batch_s=batch_s, one_by_one_s=single_s, speedup=single_s / batch_s,
+                batch_trial_moves_per_s=trial_moves / batch_s, one_by_one_trial_moves_per_s=trial_moves / single_s,
+                batch_incl_compile_s=batch_s + batch_compile,
+                one_by_one_incl_compile_s=single_s + single_compile,
+                speedup_incl_compile=(single_s + single_compile) / (batch_s + batch_compile))
+
+
+def bench_schedule_sweep(args):
+    thesis = schedules.thesis(scale=args.anneal_sweeps / 680_000)
+    sweeps = thesis.num_sweeps
+    scene = Scene.create(64, (3.0, 3.0, 5.0), 0.75, thermal=True)
+    pool = [thesis, schedules.exponential(15.81, 0.00211, sweeps),
+            schedules.cosine(15.81, 0.00211, sweeps), schedules.linear(1.58, 0.0, sweeps)]
+    replicas = 2
+    starts = np.stack([initial.random_insertion(scene, s) for s in range(len(pool) * replicas)])
+    ens = run.make_ensemble(scene, starts, seed=1)
+    members = protocols.schedule_members(ens.size, len(pool))
+    chunk = 500
+
+    def batch(warm):
+        return protocols.anneal(ens, pool, chunk=chunk) if not warm else protocols.anneal(
+            ens, [schedules.constant(1.0, chunk)] * len(pool), chunk=chunk)
+
+    def single(b):
+        one = run.select_members(ens, [b])
+
+        def fn(warm):
+            if warm:
+                return protocols.anneal(one, schedules.constant(1.0, chunk), chunk=chunk)
+            return protocols.anneal(one, pool[members[b]], chunk=chunk)
+        return fn
+
+    result = _compare(batch, [single(b) for b in range(ens.size)], ens.size, ens.size * 64 * sweeps)
+    final = protocols.anneal(ens, pool, chunk=chunk).run.ensemble
+    phi = protocols.member_packing_fractions(final, floor_margin=1.0, top_margin=1.0)  # N = 64: a thin bed
+    stats = studies.group_statistics(phi, members, len(pool))
+    result.update(K=len(pool), R=replicas, n=64, sweeps=sweeps,
+                  per_schedule=[dict(label=p.label[:60], mean=round(s["mean"], 4), std=round(s["std"], 4))
+                                for p, s in zip(pool, stats)])
+    return result
+
+
+def bench_size_scan(args):
+    sweeps = args.scan_sweeps
+    systems = list(studies.THESIS_SIZES)
+    ens, _, _ = studies.padded_ensemble(systems, (3.0, 3.0, 5.0), replicas=args.scan_replicas, seed=2)
+    chunk = 100
+
+    def batch(warm):
+        return run.run_sweeps(ens, chunk if warm else sweeps, chunk=chunk)
+
+    singles = []
+    for s, (n, d) in enumerate(systems):
+        scene = Scene.create(n, (3.0, 3.0, 5.0), d)
+        starts = np.stack([initial.random_insertion(scene, 100 * s + r) for r in range(args.scan_replicas)])
+        for r in range(args.scan_replicas):
+            one = run.make_ensemble(scene, starts[r:r + 1], seed=10 * s + r)
+            singles.append(lambda warm, one=one: run.run_sweeps(one, chunk if warm else sweeps, chunk=chunk))
+    real = sum(n for n, _ in systems) * args.scan_replicas
+    result = _compare(batch, singles, ens.size, real * sweeps)
+    result.update(systems=[list(s) for s in systems], replicas=args.scan_replicas, sweeps=sweeps,
+                  n_max=1000, padded_slot_fraction=1 - real / (ens.size * 1000),
+                  note="one by one = each system its own unpadded scene (one compile each)")
+    return result
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--reduced", action="store_true", help="quick mode: capped pour and short runs")
+    parser.add_argument("--json", default=None, help="also write the figures to this file")
+    parser.add_argument("--pour-cap", type=int, default=None, help="pour pass cap (5,000 reduced; 100,000)")
+    parser.add_argument("--cycle-cap", type=int, default=None, help="passes per shake cycle at most "
+                        "(500 reduced; 40,000)")
+    parser.add_argument("--anneal-sweeps", type=int, default=None, help="schedule length (2,000; 68,000)")
+    parser.add_argument("--scan-sweeps", type=int, default=None, help="size-scan sweeps (300; 5,000)")
+    parser.add_argument("--scan-replicas", type=int, default=None, help="members per system (1; 3)")
+    args = parser.parse_args()
+    defaults = dict(pour_cap=(5000, 100_000), cycle_cap=(500, 40_000), anneal_sweeps=(2000, 68_000),
+                    scan_sweeps=(300, 5000), scan_replicas=(1, 3))
+    for name, (quick, full) in defaults.items():
+        if getattr(args, name) is None:
+            setattr(args, name, quick if args.reduced else full)
+    figures = dict(machine=dict(platform=platform.platform(), cpu_count=os.cpu_count(),
+                                backend=jax.default_backend(), jax=jax.__version__),
+                   mode="reduced" if args.reduced else "full")
+    figures.update(bench_pour_and_shake(args))
+    print(json.dumps({k: figures[k] for k in ("pour", "shake")}), flush=True)
+    figures["schedule_sweep"] = bench_schedule_sweep(args)
+    print(json.dumps(figures["schedule_sweep"]), flush=True)
+    figures["size_scan"] = bench_size_scan(args)
+    text = json.dumps(figures, indent=2)
+    print(text)
+    if args.json:
+        with open(args.json, "w") as handle:
+            handle.write(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
