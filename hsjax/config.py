@@ -327,4 +327,6 @@ def load_scene_file(path) -> RunSpec:
             data = tomllib.load(handle)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"scene file {path!r}: not valid TOML ({exc})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"scene file {path!r}: cannot be read ({exc})") from None
     return parse_config(data, source=path)

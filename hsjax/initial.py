@@ -307,7 +307,9 @@ def from_array(scene, positions) -> np.ndarray:
     if not np.all(np.isfinite(pos)):
         raise InsertionError("init.positions: every coordinate must be finite (no NaN or inf)")
     pos = space.wrap_numpy(pos, np.asarray(scene.box, np.float64), scene.periodic)
-    report = check_configuration(scene, pos)
+    # The scene stores float32 diameters (0.3 is not exact): a user's "touching" pair or "floor
+    # contact" in decimal must not be refused for a rounding of the stored diameter.
+    report = check_configuration(scene, pos, tolerance=1e-6 if scene.dtype == "float32" else 1e-12)
     if report["outside"]:
         raise InsertionError(f"init.positions: {report['outside']} sphere(s) outside the allowed region "
                              "(below the floor, through a wall or ceiling)")
@@ -372,7 +374,8 @@ def load_positions(path) -> Tuple[np.ndarray, Optional[np.ndarray]]:
 def check_configuration(scene, positions, *, tolerance: float = 0.0) -> dict:
     """Count overlaps and wall violations in float64 (host; O(N^2) in blocks).
 
-    A pair overlaps when its minimum-image distance is below ``(d_i + d_j)/2 * (1 - tolerance)``.
+    A pair overlaps when its minimum-image distance is below ``(d_i + d_j)/2 * (1 - tolerance)``;
+    a centre is outside when it passes a wall by more than ``tolerance * d_max``.
 
     Returns:
         dict with ``overlaps`` (pairs), ``worst_overlap`` (largest ``(d_ij - r)/d_ij``),
@@ -399,6 +402,7 @@ def check_configuration(scene, positions, *, tolerance: float = 0.0) -> dict:
             min_gap = min(min_gap, float(np.min(gap)))
             worst = max(worst, float(-np.min(gap)))
     lo, hi = allowed_bounds(scene, diam)
-    outside = int(np.sum(np.any((pos < lo) | (pos > hi), axis=1)))
+    slack = tolerance * float(diam.max())  # the same relative tolerance, applied to the walls
+    outside = int(np.sum(np.any((pos < lo - slack) | (pos > hi + slack), axis=1)))
     return dict(overlaps=overlaps, worst_overlap=max(worst, 0.0), min_gap=min_gap, outside=outside,
                 nonfinite=nonfinite)

@@ -107,7 +107,7 @@ def member_arrays(scene, batch: int, diameters=None, masses=None):
 def potential_energy(scene, positions, active, weights, gravity_strength):
     """``U / (m_ref g d_ref)`` of one packing: ``g sum_i w_i z_i`` over active spheres."""
     if not scene.has_gravity:
-        return jnp.zeros((), positions.dtype)
+        return jnp.zeros(positions.shape[:-2], positions.dtype)
     z = positions[..., 2]
     return gravity_strength * jnp.sum(jnp.where(active, weights * z, 0.0), axis=-1)
 

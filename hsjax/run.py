@@ -137,10 +137,37 @@ def make_ensemble(scene, positions, *, seed=0, active=None, order_key=None, memb
         diameters, masses: optional (B, N) per-member values (padded size scans).
         defaults: optional per-member sweep parameters (see :class:`Ensemble`).
     """
-    pos = np.asarray(positions)
+    pos = np.asarray(positions, dtype=np.float64)
     if pos.ndim == 2:
         pos = pos[None]
+    n = scene.num_spheres
+    if pos.ndim != 3 or pos.shape[1:] != (n, 3):
+        raise ValueError(f"positions: expected shape (B, {n}, 3) or ({n}, 3), got {np.shape(positions)}")
+    if not np.all(np.isfinite(pos)):
+        raise ValueError("positions: every coordinate must be finite (no NaN or inf)")
     batch = pos.shape[0]
+    if active is not None:
+        act = np.asarray(active)
+        if act.shape not in ((n,), (batch, n)):
+            raise ValueError(f"active: expected shape ({batch}, {n}) or ({n},), got {act.shape}")
+    d_max = scene.max_diameter
+    for name, values in (("diameters", diameters), ("masses", masses)):
+        if values is None:
+            continue
+        arr = np.asarray(values, dtype=np.float64)
+        if arr.shape not in ((n,), (batch, n)):
+            raise ValueError(f"{name}: expected shape ({batch}, {n}) or ({n},), got {arr.shape}")
+        if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+            raise ValueError(f"{name}: every entry must be finite and > 0")
+        if name == "diameters":
+            if np.any(arr > d_max * (1 + 1e-6)):
+                raise ValueError(f"diameters: per-member diameters must be <= the scene's largest "
+                                 f"diameter {d_max:g} (the neighbour skin and cells are sized for it), "
+                                 f"got {arr.max():g}")
+            if scene.monodisperse and not np.allclose(arr, float(np.asarray(scene.diameters)[0])):
+                raise ValueError("diameters: a monodisperse scene compiles one contact distance; build "
+                                 "the scene with diameters=[...] (not all equal) to give members their "
+                                 "own diameters")
     okey, mkeys, _ = rng_lib.ensemble_keys(seed, batch)
     if order_key is not None:
         okey = order_key

@@ -68,7 +68,9 @@ def wrap_kernel(position, side, inverse_side):
     Returns:
         (..., 3) positions; unchanged on non-periodic axes (there ``side = inverse_side = 0``).
     """
-    return position - side * jnp.floor(position * inverse_side)
+    wrapped = position - side * jnp.floor(position * inverse_side)
+    # x * (1/L) can round up to exactly 1 for x just below L, giving a tiny negative result.
+    return jnp.where(wrapped < 0, wrapped + side, wrapped)
 
 
 def minimum_image_kernel(displacement, side, inverse_side):
