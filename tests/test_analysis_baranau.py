@@ -39,7 +39,7 @@ freud = pytest.importorskip("freud")
 def cube():
     path = DATA / "packing.xyzd"
     if not path.is_file():
-        pytest.skip(f"Baranau packing not found at {path}")
+        pytest.fail(f"Baranau packing not found at {path} (shared/ must sit beside the repository)")
     records = np.fromfile(path, dtype="<f8").reshape(-1, 4)
     positions = np.mod(records[:, :3], BOX_SIDE)
     tree = cKDTree(positions, boxsize=BOX_SIDE)

@@ -78,10 +78,13 @@ def test_diameters_shape_and_sign_checked():
 def test_float64_needs_x64():
     import jax
 
-    if jax.config.read("jax_enable_x64"):
-        pytest.skip("x64 already on in this process")  # pragma: no cover
-    with pytest.raises(SceneError, match="^dtype: float64 needs 64-bit JAX"):
-        Scene.create(10, (3.0, 3.0, 5.0), 0.3, dtype="float64")
+    previous = jax.config.read("jax_enable_x64")
+    jax.config.update("jax_enable_x64", False)
+    try:
+        with pytest.raises(SceneError, match="^dtype: float64 needs 64-bit JAX"):
+            Scene.create(10, (3.0, 3.0, 5.0), 0.3, dtype="float64")
+    finally:
+        jax.config.update("jax_enable_x64", previous)
 
 
 def test_small_periodic_box_allowed_down_to_one_diameter():
