@@ -91,12 +91,15 @@ def _add_scene_args(parser, *, n, diameter, box, temperature=True):
     parser.add_argument("--dtype", choices=("float32", "float64"), default="float32")
 
 
-def _add_pour_args(parser, max_sweeps=20000):
+def _add_pour_args(parser, max_sweeps=None):
+    from .config import POUR_DEFAULTS
+
+    max_sweeps = POUR_DEFAULTS["max_sweeps"] if max_sweeps is None else max_sweeps
     parser.add_argument("--max-sweeps", type=_positive_int("--max-sweeps"), default=max_sweeps,
                         help="pour pass cap")
     parser.add_argument("--criterion", choices=("plateau", "thesis"), default="plateau")
-    parser.add_argument("--window", type=_positive_int("--window"), default=500)
-    parser.add_argument("--tolerance", type=_nonnegative_float("--tolerance"), default=1e-3,
+    parser.add_argument("--window", type=_positive_int("--window"), default=POUR_DEFAULTS["window"])
+    parser.add_argument("--tolerance", type=_nonnegative_float("--tolerance"), default=POUR_DEFAULTS["tolerance"],
                         help="plateau: allowed mean drop per sphere per window [d]")
     parser.add_argument("--eps", type=_nonnegative_float("--eps"), default=1e-6,
                         help="thesis criterion tolerance on the running-mean ratio")
@@ -128,13 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
     pour.add_argument("--temperature", type=_nonnegative_float("--temperature"), default=0.0)
     pour.add_argument("--replicas", type=_positive_int("--replicas"), default=1)
     pour.add_argument("--seed", type=int, default=0)
-    pour.add_argument("--max-sweeps", type=_positive_int("--max-sweeps"), default=40000)
-    pour.add_argument("--criterion", choices=("plateau", "thesis"), default="plateau")
-    pour.add_argument("--window", type=_positive_int("--window"), default=500)
-    pour.add_argument("--tolerance", type=_nonnegative_float("--tolerance"), default=2e-3,
-                      help="plateau: allowed mean drop per sphere per window [d]")
-    pour.add_argument("--eps", type=_nonnegative_float("--eps"), default=1e-6,
-                      help="thesis criterion tolerance on the running-mean ratio")
+    _add_pour_args(pour)
     pour.add_argument("--strategy", choices=("sequential", "checkerboard"), default="sequential")
     pour.add_argument("--dtype", choices=("float32", "float64"), default="float32")
     _add_outputs(pour)

@@ -41,6 +41,7 @@ same trajectory.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple, Optional
 
@@ -53,6 +54,7 @@ from . import rng as rng_lib
 from . import space
 from .state import (
     ERROR_CELL_OVERFLOW,
+    ERROR_MAX_MOVE,
     ERROR_NONFINITE,
     PackingState,
     SweepInfo,
@@ -77,6 +79,10 @@ __all__ = [
 
 
 GATHER_BLOCK = 32
+# No early exit: a lax.cond that skips the neighbour gather of a rejected uphill move (B = 1)
+# was measured 2.7-5x *slower* per trial at N = 1000 and 16 000 (XLA:CPU copies the carried
+# position array into the conditional's operands on every step), so every trial runs the same
+# straight-line code (experiments/profile_sweep.py).
 
 
 class Sampler(NamedTuple):
@@ -264,24 +270,36 @@ def _sequential_core(scene, order, displacement, log_u, positions, active, neigh
         trial = old + x["du"]
         if any_periodic:
             trial = space.wrap_kernel(trial, side, inverse_side)
-        # Neighbours in blocks of at most GATHER_BLOCK: XLA:CPU's gather fusion is several
-        # times slower per element beyond about 100 gathered elements (measured: 0.62 ms per
-        # 1000 trials at K = 32, 2.3 ms at K = 40).
-        overlap = jnp.zeros(tail, bool)
-        flat_1d = flat.reshape(-1)
-        for lo_k in range(0, num_neighbours, GATHER_BLOCK):
-            hi_k = min(num_neighbours, lo_k + GATHER_BLOCK)
-            others = flat_1d[x["nbr_index"][3 * lo_k : 3 * hi_k]].reshape((hi_k - lo_k, 3) + tail)
-            dr = others - trial[None]
-            if any_periodic:
-                dr = space.minimum_image_kernel(dr, side[None], inverse_side[None])
-            r2 = jnp.sum(dr * dr, axis=1)  # (k, B)
-            if poly:
-                d_j = diam_flat[x["nbr_flat"][lo_k:hi_k]]
-                contact = 0.5 * (x["d_i"][None] + d_j)
-                overlap |= jnp.any(r2 < contact * contact, axis=0)
+        def overlaps(trial):
+            # Neighbours in blocks of at most GATHER_BLOCK: XLA:CPU's gather fusion is several
+            # times slower per element beyond about 100 gathered elements (measured: 0.62 ms per
+            # 1000 trials at K = 32, 2.3 ms at K = 40).
+            overlap = jnp.zeros(tail, bool)
+            flat_1d = flat.reshape(-1)
+            for lo_k in range(0, num_neighbours, GATHER_BLOCK):
+                hi_k = min(num_neighbours, lo_k + GATHER_BLOCK)
+                others = flat_1d[x["nbr_index"][3 * lo_k : 3 * hi_k]].reshape((hi_k - lo_k, 3) + tail)
+                dr = others - trial[None]
+                if any_periodic:
+                    dr = space.minimum_image_kernel(dr, side[None], inverse_side[None])
+                r2 = jnp.sum(dr * dr, axis=1)  # (k, B)
+                if poly:
+                    d_j = diam_flat[x["nbr_flat"][lo_k:hi_k]]
+                    contact = 0.5 * (x["d_i"][None] + d_j)
+                    overlap |= jnp.any(r2 < contact * contact, axis=0)
+                else:
+                    overlap |= jnp.any(r2 < contact2, axis=0)
+            return overlap
+
+        uphill = None
+        if scene.has_gravity:
+            # Kept as a (3, B) vector op: extracting the z component as a scalar splits the fusion.
+            d_energy = (trial - old) * ez * x["w_i"][None]
+            if scene.thermal:
+                uphill = jnp.any((d_energy > 0) & (d_energy >= x["threshold"][None]), axis=0)
             else:
-                overlap |= jnp.any(r2 < contact2, axis=0)
+                uphill = jnp.any(d_energy > 0, axis=0)
+        overlap = overlaps(trial)
         ok = ~overlap & x["act"]
         if poly:
             b = _wall_bounds(scene, 0.5 * x["d_i"], dtype)
@@ -290,14 +308,8 @@ def _sequential_core(scene, order, displacement, log_u, positions, active, neigh
                 ok &= ~jnp.any((trial < lo) | (trial > hi), axis=0)
         elif bounds is not None:
             ok &= ~jnp.any((trial < bounds[0]) | (trial > bounds[1]), axis=0)
-        if scene.has_gravity:
-            # Kept as a (3, B) vector op: extracting the z component as a scalar splits the fusion.
-            d_energy = (trial - old) * ez * x["w_i"][None]
-            if scene.thermal:
-                uphill = (d_energy > 0) & (d_energy >= x["threshold"][None])
-            else:
-                uphill = d_energy > 0
-            ok &= ~jnp.any(uphill, axis=0)
+        if uphill is not None:
+            ok &= ~uphill
         new = jnp.where(ok[None], trial, old)
         flat = jax.lax.dynamic_update_slice_in_dim(flat, new, 3 * i, axis=0)
         return (flat, accepted + ok.astype(jnp.int32)), None
@@ -546,10 +558,15 @@ def maybe_rebuild(scene, spec: nbr_lib.NeighbourSpec, state: PackingState, param
     miss a contact pay for a build. The whole scan sits behind one more scalar ``cond`` on "any
     member", so sweeps without rebuilds pay nothing. Rebuilding never changes a trajectory.
     """
-    need = jax.vmap(lambda s, m: nbr_lib.needs_rebuild(scene, s.positions, s.reference_positions,
-                                                        s.active, m))(state, params.max_move)
     if diameters is None:
         diameters = jnp.broadcast_to(scene.diameters, state.active.shape)
+    need = jax.vmap(lambda s, m, d: nbr_lib.needs_rebuild(scene, s.positions, s.reference_positions,
+                                                           s.active, m, d))(state, params.max_move, diameters)
+    # A delta the member's skin cannot cover would leave even a fresh list invalid during the
+    # sweep: flag it (the driver raises) instead of risking a missed contact.
+    too_large = jax.vmap(lambda a, m, d: nbr_lib.move_too_large(scene, a, m, d))(
+        state.active, params.max_move, diameters) & ~params.frozen
+    state = state._replace(error=state.error | jnp.where(too_large, ERROR_MAX_MOVE, 0).astype(jnp.int32))
 
     def rebuild_one(member):
         st, d = member
@@ -585,6 +602,12 @@ def ensemble_sweep(scene, spec, order_key, member_keys, state, params, diameters
 
 
 # ----------------------------------------------------------------------------- init / single packing
+@functools.partial(jax.jit, static_argnames=("spec",))
+def _build_batch(scene, positions, active, diameters, *, spec):
+    """Lists of a batch (module level, so it compiles once per scene statics, spec and B)."""
+    return jax.vmap(lambda p, a, d: nbr_lib.build(scene, p, a, spec, d))(positions, active, diameters)
+
+
 def ensemble_init(scene, positions, active=None, spec: Optional[nbr_lib.NeighbourSpec] = None,
                   diameters=None):
     """Batched initial state from (B, N, 3) positions (host side: allocates the capacities).
@@ -605,8 +628,7 @@ def ensemble_init(scene, positions, active=None, spec: Optional[nbr_lib.Neighbou
                             (batch, scene.num_spheres))
     if spec is None:
         spec = nbr_lib.allocate(scene, np.asarray(pos), np.asarray(act), diameters=np.asarray(diam))
-    neighbours, error = jax.jit(jax.vmap(lambda p, a, d: nbr_lib.build(scene, p, a, spec, d)))(
-        pos, act, diam)
+    neighbours, error = _build_batch(scene, pos, act, diam, spec=spec)
     state = PackingState(
         positions=pos,
         active=act,

@@ -13,6 +13,14 @@ sphere has more candidates than fit, :data:`~hsjax.state.ERROR_NEIGHBOUR_OVERFLO
 the returned flag, nothing is silently dropped *from the physics*: the host driver reallocates
 with a larger capacity and reruns the chunk from its saved start (``jax-md``'s documented loop).
 
+Per-member skin. Members of one ensemble may carry their own diameters (padded size scans, where
+a member of 1000 spheres of d = 0.3 shares its shape with 64 of d = 0.75). A skin sized for the
+largest sphere would give the small-sphere member a cutoff of 3 of its diameters and ~5x the
+neighbours it needs, so each member's skin scales with its own largest diameter:
+``skin_b = skin * d_max,b / d_max`` (:func:`member_skin`; exactly ``skin`` when the member has
+the scene's largest sphere). Its trial steps must then obey ``2 sqrt(3) delta_b < skin_b``; the
+sweep flags :data:`~hsjax.state.ERROR_MAX_MOVE` otherwise, and the driver raises.
+
 The cell list clips the cell index on non-periodic axes, so the end cells are open-ended: a pair
 closer than one cell side always lies in the same or adjacent cells, wherever the spheres are.
 """
@@ -36,6 +44,8 @@ __all__ = [
     "build_brute_force",
     "needs_rebuild",
     "max_displacement",
+    "member_skin",
+    "member_skin_numpy",
 ]
 
 
@@ -53,6 +63,35 @@ class NeighbourSpec(NamedTuple):
     grid: Tuple[int, int, int]
     cell_capacity: int
     cell_side: Tuple[float, float, float]
+
+
+def member_skin(scene, diameters, active):
+    """Verlet skin of one member [length]: ``skin * (largest active diameter / scene's largest)``.
+
+    Args:
+        diameters: (N,) the member's diameters; active: (N,) bool.
+
+    A monodisperse scene's members all have the scene's diameter (``make_ensemble`` enforces it),
+    so their skin is the scene's constant and nothing is computed.
+    """
+    dtype = diameters.dtype
+    skin = jnp.asarray(scene.neighbour_skin, dtype)
+    if scene.monodisperse:
+        return skin
+    d_max = jnp.max(jnp.asarray(scene.diameters, dtype))  # a leaf: traced inside jit
+    largest = jnp.max(jnp.where(active, diameters, 0.0))
+    largest = jnp.where(largest > 0, largest, d_max)  # a member without active spheres
+    # Exactly the scene's skin for a member holding the scene's largest sphere (no rounding).
+    return jnp.where(largest >= d_max, skin, skin * (largest / d_max))
+
+
+def member_skin_numpy(scene, diameters, active) -> float:
+    """Host (float64) version of :func:`member_skin` for one member."""
+    if scene.monodisperse:
+        return float(scene.neighbour_skin)
+    d = np.asarray(diameters, np.float64)[np.asarray(active, bool)]
+    largest = float(d.max()) if d.size else scene.max_diameter
+    return float(scene.neighbour_skin) * min(1.0, largest / scene.max_diameter)
 
 
 def _cutoff_max(scene) -> float:
@@ -100,16 +139,17 @@ def allocate(scene, positions, active=None, *, margin: float = 1.3, minimum_dens
     diam_all = np.broadcast_to(np.asarray(scene.diameters if diameters is None else diameters,
                                           dtype=np.float64), pos.shape[:2])
     diam = diam_all[act] if act.any() else diam_all.ravel()
-    skin = scene.neighbour_skin
-    counts_max, cell_max = 1, 1
+    counts_max, cell_max, expected = 1, 1, 0.0
     for b in range(pos.shape[0]):
+        skin = member_skin_numpy(scene, diam_all[b], act[b])
         counts, cell_counts = _host_counts(pos[b], act[b], diam_all[b], np.asarray(scene.box, np.float64),
                                            scene.periodic, skin, grid, side)
         counts_max = max(counts_max, int(counts.max(initial=0)))
         cell_max = max(cell_max, int(cell_counts.max(initial=0)))
-    d_mean = float(np.mean(diam))
-    rc = d_mean + skin
-    expected = minimum_density * 6.0 / math.pi / d_mean**3 * (4.0 / 3.0) * math.pi * rc**3
+        d_b = diam_all[b][act[b]] if act[b].any() else diam_all[b]
+        d_mean = float(np.mean(d_b))
+        rc = d_mean + skin
+        expected = max(expected, minimum_density * 6.0 / math.pi / d_mean**3 * (4.0 / 3.0) * math.pi * rc**3)
     capacity = int(math.ceil(max(counts_max * margin, expected * 1.1))) + 2
     capacity = min(capacity, max(n - 1, 1))
     cell_volume = side[0] * side[1] * side[2]
@@ -211,7 +251,7 @@ def build_brute_force(scene, positions, active, capacity: int, diameters=None):
     n = scene.num_spheres
     side, inverse_side = space.periodic_sides(scene.box, scene.periodic, positions.dtype)
     diam = (scene.diameters if diameters is None else diameters).astype(positions.dtype)
-    skin = jnp.asarray(scene.neighbour_skin, positions.dtype)
+    skin = member_skin(scene, diam, active)
 
     def row(i):
         r2 = jnp.zeros((n,), positions.dtype)
@@ -278,7 +318,7 @@ def build(scene, positions, active, spec: NeighbourSpec, diameters=None):
                 offsets.append((dx, dy, dz))
     offsets = jnp.asarray(offsets, jnp.int32)  # (M, 3)
     diam = (scene.diameters if diameters is None else diameters).astype(dtype)
-    skin = jnp.asarray(scene.neighbour_skin, dtype)
+    skin = member_skin(scene, diam, active)
     positions_pad = jnp.concatenate([positions, jnp.zeros((1, 3), dtype)])
     diam_pad = jnp.concatenate([diam, jnp.zeros((1,), dtype)])
     active_pad = jnp.concatenate([active, jnp.zeros((1,), bool)])
@@ -314,9 +354,20 @@ def max_displacement(scene, positions, reference_positions, active):
     return jnp.sqrt(jnp.max(jnp.where(active, jnp.sum(dr * dr, axis=-1), 0.0)))
 
 
-def needs_rebuild(scene, positions, reference_positions, active, max_move):
-    """True when the list might miss a contact during the next sweep (see module docstring)."""
+def needs_rebuild(scene, positions, reference_positions, active, max_move, diameters=None):
+    """True when the list might miss a contact during the next sweep (see module docstring).
+
+    Args:
+        diameters: optional (N,) member diameters (for the member's skin, :func:`member_skin`).
+    """
     drift = max_displacement(scene, positions, reference_positions, active)
     reach = 2.0 * math.sqrt(3.0) * max_move
+    skin = scene.neighbour_skin if diameters is None else member_skin(scene, diameters, active)
     # A relative margin of 1e-5 absorbs rounding of the distances themselves.
-    return 2.0 * drift + reach > scene.neighbour_skin * (1.0 - 1e-5)
+    return 2.0 * drift + reach > skin * (1.0 - 1e-5)
+
+
+def move_too_large(scene, active, max_move, diameters=None):
+    """True when even a fresh list cannot stay valid over one sweep: ``2 sqrt(3) delta >= skin``."""
+    skin = scene.neighbour_skin if diameters is None else member_skin(scene, diameters, active)
+    return 2.0 * math.sqrt(3.0) * max_move > skin * (1.0 - 1e-5)

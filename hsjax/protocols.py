@@ -58,6 +58,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import run as run_lib
+from .config import POUR_DEFAULTS
 from . import schedules as schedules_lib
 
 __all__ = [
@@ -192,8 +193,9 @@ def _check_number(name, value):
     return arr
 
 
-def pour_monitor(scene, *, criterion="plateau", window=500, tolerance=2e-4, eps=1e-6,
-                 fortran_mean=False, max_sweeps=100_000, initial_energy=None, batch=1,
+def pour_monitor(scene, *, criterion=POUR_DEFAULTS["criterion"], window=POUR_DEFAULTS["window"],
+                 tolerance=POUR_DEFAULTS["tolerance"], eps=POUR_DEFAULTS["eps"], fortran_mean=False,
+                 max_sweeps=POUR_DEFAULTS["max_sweeps"], initial_energy=None, batch=1,
                  num_spheres=None, converged=None):
     """Build the in-scan convergence monitor and its initial state.
 
@@ -325,8 +327,9 @@ class PourResult:
     sweeps: int = 0
 
 
-def pour(ens: run_lib.Ensemble, *, criterion="plateau", window=500, tolerance=2e-4, eps=1e-6,
-         fortran_mean=False, max_sweeps=100_000, chunk=None, progress=False, callback=None,
+def pour(ens: run_lib.Ensemble, *, criterion=POUR_DEFAULTS["criterion"], window=POUR_DEFAULTS["window"],
+         tolerance=POUR_DEFAULTS["tolerance"], eps=POUR_DEFAULTS["eps"], fortran_mean=False,
+         max_sweeps=POUR_DEFAULTS["max_sweeps"], chunk=None, progress=False, callback=None,
          warmup=False, resume=None, on_chunk=None) -> PourResult:
     """Settle every member until its convergence criterion fires (or ``max_sweeps``).
 
@@ -434,8 +437,9 @@ _SHAKE_RECORDS = ("passes", "lifted_energy", "energy", "packing_fraction", "shak
 
 
 def shake(ens: run_lib.Ensemble, *, amplitude=None, cycles: int = 10, passes: Optional[int] = None,
-          criterion="plateau", window=500, tolerance=2e-4, eps=1e-6, fortran_mean=False,
-          max_sweeps=40_000, stop_when_stalled: bool = False, min_rise: float = 0.0,
+          criterion=POUR_DEFAULTS["criterion"], window=POUR_DEFAULTS["window"],
+          tolerance=POUR_DEFAULTS["tolerance"], eps=POUR_DEFAULTS["eps"], fortran_mean=False,
+          max_sweeps=POUR_DEFAULTS["max_sweeps"], stop_when_stalled: bool = False, min_rise: float = 0.0,
           patience: int = 1, chunk=None, progress=False, callback=None, resume=None,
           on_chunk=None, packing_options: Optional[dict] = None) -> ShakeResult:
     """Tap the packings: lift every active sphere by ``amplitude``, resettle, repeat.

@@ -35,6 +35,7 @@ from . import neighbours as nbr_lib
 from . import rng as rng_lib
 from .state import (
     ERROR_CELL_OVERFLOW,
+    ERROR_MAX_MOVE,
     ERROR_NEIGHBOUR_OVERFLOW,
     ERROR_NONFINITE,
     PackingState,
@@ -79,6 +80,9 @@ class Ensemble:
             ``max_move``, ``gravity_strength`` mapping to (B,) arrays; they replace the scene's
             values in every table built by :func:`member_table` (padded size scans give each
             member its own ``delta``).
+        sharding: ``None`` (one device), or the ``jax.sharding.NamedSharding`` of the member axis
+            set by :func:`hsjax.parallel.shard_ensemble`; :func:`run_chunk` then runs each device's
+            members in place (``shard_map``) and places each chunk's table with it.
     """
 
     scene: object
@@ -91,24 +95,20 @@ class Ensemble:
     weights: jax.Array
     independent_orders: bool = False
     defaults: Optional[dict] = None
+    sharding: Optional[object] = None
 
     @property
     def size(self) -> int:
         return int(self.state.positions.shape[0])
 
 
-@functools.partial(jax.jit, static_argnames=("spec",))
 def _build_lists(scene, positions, active, diameters, *, spec):
-    return jax.vmap(lambda p, a, d: nbr_lib.build(scene, p, a, spec, d))(positions, active, diameters)
+    return mp._build_batch(scene, positions, active, diameters, spec=spec)
 
 
 def _ensemble_init(scene, positions, active, diameters):
-    """:func:`hsjax.metropolis.ensemble_init` with a module-level jitted list builder.
-
-    ``ensemble_init`` jits a fresh lambda on every call, so every new ensemble recompiled the
-    neighbour-list builder (about 2.5 s on CPU); this one compiles once per (scene statics,
-    capacity, batch size). The state is the same.
-    """
+    """:func:`hsjax.metropolis.ensemble_init` (the same module-level jitted list builder: it
+    compiles once per scene statics, capacity and batch size, not once per ensemble)."""
     dtype = scene.float_dtype
     pos = jnp.asarray(positions, dtype)
     batch = pos.shape[0]
@@ -178,29 +178,40 @@ def make_ensemble(scene, positions, *, seed=0, active=None, order_key=None, memb
     d, w = mp.member_arrays(scene, batch, diameters, masses)
     state, spec = _ensemble_init(scene, pos, active, d)
     capacity = mp.checkerboard_capacity(scene, pos) if scene.strategy == "checkerboard" else 0
-    return Ensemble(scene=scene, state=state, spec=spec, cell_capacity=capacity, order_key=okey,
-                    member_keys=mkeys, diameters=d, weights=w, independent_orders=independent_orders,
-                    defaults=_check_defaults(scene, batch, defaults))
+    ens = Ensemble(scene=scene, state=state, spec=spec, cell_capacity=capacity, order_key=okey,
+                   member_keys=mkeys, diameters=d, weights=w, independent_orders=independent_orders)
+    return dataclasses.replace(ens, defaults=_check_defaults(scene, batch, defaults, member_max_move(ens)))
 
 
 def select_members(ens: Ensemble, members) -> Ensemble:
     """The sub-ensemble of the given members (same keys, state, sweep counters and lists).
 
     ``select_members(ens, [b])`` runs member ``b`` alone and reproduces it bit for bit (the
-    sequential strategy's visiting order comes from the shared order key).
+    sequential strategy's visiting order comes from the shared order key). The sub-ensemble is
+    not sharded (``sharding=None``); :func:`hsjax.parallel.shard_ensemble` places it again.
     """
     idx = np.atleast_1d(np.asarray(members, np.int64))
     take = lambda v: jnp.asarray(v)[idx]  # noqa: E731
     defaults = None if ens.defaults is None else {k: np.asarray(v)[idx] for k, v in ens.defaults.items()}
     return dataclasses.replace(ens, state=jax.tree_util.tree_map(take, ens.state),
                                member_keys=take(ens.member_keys), diameters=take(ens.diameters),
-                               weights=take(ens.weights), defaults=defaults)
+                               weights=take(ens.weights), defaults=defaults, sharding=None)
 
 
 DEFAULT_KEYS = ("temperature", "max_move", "gravity_strength")
 
 
-def _check_defaults(scene, batch, defaults):
+def member_max_move(ens: Ensemble) -> np.ndarray:
+    """(B,) the largest ``delta`` each member's Verlet skin allows (the scene's ``max_move``,
+    scaled like the member's skin when it has its own, smaller, diameters)."""
+    scene = ens.scene
+    diam = np.asarray(ens.diameters, np.float64)
+    act = np.asarray(ens.state.active, bool)
+    ratio = np.array([nbr_lib.member_skin_numpy(scene, d, a) for d, a in zip(diam, act)]) / scene.neighbour_skin
+    return float(scene.max_move) * ratio
+
+
+def _check_defaults(scene, batch, defaults, limits=None):
     if defaults is None:
         return None
     unknown = set(defaults) - set(DEFAULT_KEYS)
@@ -213,10 +224,13 @@ def _check_defaults(scene, batch, defaults):
             raise ValueError(f"defaults.{key}: expected finite values >= 0")
         out[key] = arr.copy()
     if "max_move" in out:
-        limit = float(scene.max_move) * (1 + 1e-6)
-        if np.any(out["max_move"] <= 0) or np.any(out["max_move"] > limit):
-            raise ValueError(f"defaults.max_move: each member's delta must be in (0, {float(scene.max_move):g}] "
-                             "(the scene's max_move sized the neighbour skin)")
+        limit = np.full(batch, float(scene.max_move)) if limits is None else np.asarray(limits, np.float64)
+        bad = np.nonzero((out["max_move"] <= 0) | (out["max_move"] > limit * (1 + 1e-6)))[0]
+        if bad.size:
+            b = int(bad[0])
+            raise ValueError(f"defaults.max_move: member {b}'s delta must be in (0, {limit[b]:g}], got "
+                             f"{out['max_move'][b]:g} (the scene's max_move sized the neighbour skin; "
+                             "a member with smaller diameters has a proportionally thinner skin)")
     return out
 
 
@@ -296,6 +310,10 @@ _chunk_jit = jax.jit(_chunk_impl, static_argnames=("spec", "cell_capacity", "ind
 
 def run_chunk(ens: Ensemble, table: SweepParams, monitor=None, monitor_state=None, start_index=0):
     """Run one chunk (no host checks). Returns ``(state, monitor_state, infos (S, B))``."""
+    if ens.sharding is not None:
+        from . import parallel  # imported here: parallel imports this module
+
+        return parallel.run_chunk_sharded(ens, table, monitor, monitor_state, start_index)
     return _chunk_jit(ens.scene, ens.order_key, ens.member_keys, ens.state, table, ens.diameters,
                       ens.weights, monitor_state, jnp.asarray(start_index, jnp.int32), spec=ens.spec,
                       cell_capacity=ens.cell_capacity, independent_orders=ens.independent_orders,
@@ -431,6 +449,12 @@ def run_sweeps(
                                    f"({describe_error(error)})")
             ens = _regrow(ens, error)
             continue
+        if error & ERROR_MAX_MOVE:
+            bad = [int(b) for b in np.nonzero(np.asarray(state.error) & ERROR_MAX_MOVE)[0]]
+            limits = member_max_move(ens)
+            raise ValueError(f"max_move: a sweep table asked for a delta above the limit of member(s) "
+                             f"{bad[:8]} (limits {[float(f'{limits[b]:.6g}') for b in bad[:8]]}): each "
+                             "member's delta must satisfy 2 sqrt(3) delta < its neighbour skin")
         if error & ERROR_NONFINITE:
             raise RuntimeError("a non-finite coordinate appeared; this is a bug, please report it "
                                f"(scene {scene.to_dict()})")

@@ -154,8 +154,8 @@ class Scene:
             reference_diameter: ``d_ref``; default the largest diameter.
             dtype: ``"float32"`` (default) or ``"float64"`` (needs ``jax_enable_x64``).
             strategy: ``"sequential"`` (the thesis's sphere-by-sphere sweep) or ``"checkerboard"``.
-            neighbour_skin: Verlet skin [length], > ``2 sqrt(3) delta``; default
-                ``2 sqrt(3) delta + 0.3 d_max``.
+            neighbour_skin: Verlet skin [length], > ``2 sqrt(3) delta (1 + 1e-4)``; default
+                ``2 sqrt(3) delta + 0.3 d_max`` with gravity, ``+ 1.0 d_max`` without (a fluid).
 
         Raises:
             SceneError: naming the offending field and its valid range.
@@ -252,9 +252,14 @@ class Scene:
         # No box-size condition is needed beyond L >= d_max: the minimum-image distance is a metric
         # on the torus, so the Verlet argument holds for any periodic side, and the closest image
         # is the one that can overlap.
-        minimum_skin = 2.0 * SQRT3 * delta
+        # (A relative margin of 1e-4 above the bound keeps the in-sweep check free of rounding.)
+        minimum_skin = 2.0 * SQRT3 * delta * (1.0 + 1e-4)
         if neighbour_skin is None:
-            skin = minimum_skin + 0.3 * d_max
+            # A bed under gravity drifts slowly: 0.3 d_max of slack keeps K small. A scene without
+            # gravity is a fluid whose spheres keep diffusing: with 0.3 d_max it rebuilds before
+            # every sweep (a build costs ~50 sweeps' worth of trials), and 1.0 d_max measured
+            # ~3.7x faster per trial at packing fraction 0.5 (experiments/bench_suite.py).
+            skin = 2.0 * SQRT3 * delta + (0.3 if gravity else 1.0) * d_max
         else:
             skin = _finite_number("neighbour_skin", neighbour_skin, low=minimum_skin, low_inclusive=False)
 

@@ -24,7 +24,6 @@ from typing import Callable, Sequence, Tuple
 
 import jax.numpy as jnp
 import numpy as np
-from jax_md import space as jmd_space
 
 __all__ = [
     "slab",
@@ -95,6 +94,12 @@ def slab(box: Sequence[float], periodic: Sequence[bool] = (True, True, False)) -
         >>> displacement, shift = slab([3.0, 3.0, 5.0])
         >>> displacement(jnp.array([0.1, 0.1, 4.9]), jnp.array([2.9, 0.1, 0.1]))  # z not wrapped
     """
+    # Imported here, not at module level: ``import jax_md`` runs its package __init__, which
+    # loads its neural-network and rigid-body modules (10-15 s on this 2-core CPU, several
+    # times the cost of importing jax). The kernels use the equivalent branch-free forms below,
+    # so a pour never needs it; tests/test_space.py pins those forms to this pair.
+    from jax_md import space as jmd_space
+
     mask = jnp.asarray(np.asarray(periodic, dtype=bool))
     box = jnp.asarray(box)
     safe_side = jnp.where(mask, box, jnp.ones_like(box))

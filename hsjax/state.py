@@ -19,6 +19,7 @@ __all__ = [
     "ERROR_NEIGHBOUR_OVERFLOW",
     "ERROR_CELL_OVERFLOW",
     "ERROR_NONFINITE",
+    "ERROR_MAX_MOVE",
     "describe_error",
 ]
 
@@ -26,6 +27,7 @@ __all__ = [
 ERROR_NEIGHBOUR_OVERFLOW = 1  # a sphere had more neighbours than the list capacity
 ERROR_CELL_OVERFLOW = 2  # a checkerboard cell held more spheres than its capacity
 ERROR_NONFINITE = 4  # a non-finite coordinate appeared (never expected; checked every sweep)
+ERROR_MAX_MOVE = 8  # a sweep's delta was too large for the member's Verlet skin (2 sqrt(3) delta >= skin)
 
 
 def describe_error(code: int) -> str:
@@ -37,6 +39,8 @@ def describe_error(code: int) -> str:
         names.append("cell overflow")
     if code & ERROR_NONFINITE:
         names.append("non-finite coordinate")
+    if code & ERROR_MAX_MOVE:
+        names.append("max_move too large for the neighbour skin (2 sqrt(3) delta >= skin)")
     return ", ".join(names) if names else "none"
 
 

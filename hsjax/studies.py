@@ -36,7 +36,7 @@ import numpy as np
 from . import rng as rng_lib
 from . import run as run_lib
 from . import schedules as schedules_lib
-from .config import ConfigError, InitSpec, ProtocolSpec, RunSpec, _check_protocol, check_protocols
+from .config import POUR_DEFAULTS, ConfigError, InitSpec, ProtocolSpec, RunSpec, _check_protocol, check_protocols
 from .scene import Scene
 
 __all__ = [
@@ -246,7 +246,8 @@ def size_scan(systems=THESIS_SIZES, box=(3.0, 3.0, 5.0), *, replicas: int = 3, s
     from . import jobs
 
     specs = _protocol_specs(protocols if protocols is not None else
-                            [dict(kind="pour", window=500, tolerance=2e-4, max_sweeps=44_000)])
+                            [dict(kind="pour", window=POUR_DEFAULTS["window"], tolerance=POUR_DEFAULTS["tolerance"],
+                                  max_sweeps=44_000)])
     t0 = time.perf_counter()
     ens, members, scene = padded_ensemble(systems, box, replicas=replicas, seed=seed, temperature=temperature,
                                           thermal=thermal, max_move_fraction=max_move_fraction, dtype=dtype,

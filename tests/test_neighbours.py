@@ -78,3 +78,47 @@ def test_needs_rebuild_threshold():
     # a displacement across the periodic face is measured by minimum image
     wrapped = pos.at[5, 0].set(pos[5, 0] + 3.0)
     assert not bool(neighbours.needs_rebuild(scene, wrapped, pos, active, delta))
+
+
+def test_member_skin_scales_with_the_members_largest_sphere():
+    """A member of small spheres in a polydisperse-flagged scene gets a proportionally thinner skin,
+    and its list holds exactly the pairs within (d_i + d_j)/2 + that skin (not the scene's)."""
+    scene = Scene.create(200, (3.0, 3.0, 5.0), diameters=np.r_[0.75, np.full(199, 0.3)], max_move=0.125)
+    small = Scene.create(200, (3.0, 3.0, 5.0), 0.3, max_move=0.05)
+    pos = initial.random_insertion(small, 3)
+    diam = np.full(200, 0.3)
+    active = np.ones(200, bool)
+    skin = neighbours.member_skin_numpy(scene, diam, active)
+    np.testing.assert_allclose(skin, scene.neighbour_skin * 0.3 / 0.75, rtol=1e-12)
+    assert float(neighbours.member_skin(scene, jnp.asarray(diam, jnp.float32), jnp.asarray(active))) == \
+        pytest.approx(skin, rel=1e-6)
+    # The scene's largest sphere gives exactly the scene's skin (no rounding).
+    own = np.asarray(scene.diameters, np.float32)
+    assert float(neighbours.member_skin(scene, jnp.asarray(own), jnp.asarray(active))) == \
+        np.float32(scene.neighbour_skin)
+    spec = neighbours.allocate(scene, pos, active, diameters=diam)
+    table, error = neighbours.build(scene, jnp.asarray(pos, jnp.float32), jnp.asarray(active), spec,
+                                    jnp.asarray(diam, jnp.float32))
+    assert int(error) == 0
+    thin = Scene.create(200, (3.0, 3.0, 5.0), 0.3, max_move=0.05, neighbour_skin=skin)
+    assert _as_sets(table, 200) == _exact_sets(thin, pos)
+    # ... and the capacity is sized for the thin skin, not for the 0.75 sphere's.
+    assert spec.capacity <= neighbours.allocate(thin, pos).capacity + 2
+    # A delta the thin skin cannot cover is flagged; the scene's own delta fits the large sphere.
+    assert bool(neighbours.move_too_large(scene, jnp.asarray(active), 0.125, jnp.asarray(diam, jnp.float32)))
+    assert not bool(neighbours.move_too_large(scene, jnp.asarray(active), 0.05, jnp.asarray(diam, jnp.float32)))
+    assert not bool(neighbours.move_too_large(scene, jnp.asarray(active), 0.125, jnp.asarray(own)))
+
+
+def test_too_large_delta_for_a_members_skin_is_an_error_naming_max_move():
+    from hsjax import run
+
+    scene = Scene.create(50, (3.0, 3.0, 5.0), diameters=np.r_[0.75, np.full(49, 0.3)], max_move=0.125)
+    small = Scene.create(50, (3.0, 3.0, 5.0), 0.3, max_move=0.05)
+    pos = initial.random_insertion(small, 4)
+    with pytest.raises(ValueError, match="defaults.max_move: member 0"):
+        run.make_ensemble(scene, pos, diameters=np.full(50, 0.3), defaults=dict(max_move=0.1))
+    ens = run.make_ensemble(scene, pos, diameters=np.full(50, 0.3))
+    np.testing.assert_allclose(run.member_max_move(ens), [0.05], rtol=1e-6)  # float32 diameters
+    with pytest.raises(ValueError, match="^max_move: a sweep table"):
+        run.run_sweeps(ens, 5, chunk=5, table_fn=lambda first, length: run.member_table(ens, length, max_move=0.1))
