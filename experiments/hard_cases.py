@@ -3,7 +3,7 @@
 Runs every case of ``tests/test_hard_cases.py`` through the same builders and the same float64
 checks (:func:`run_case`, :func:`check_run`), in segments, checking after each segment, and writes
 
-    experiments/results/hard_cases.md   (markdown table)
+    experiments/results/hard_cases.md   (markdown table; hard_cases_quick.* with --quick)
     experiments/results/hard_cases.csv
 
 with one row per case (and one per adversarial float32 contact test of the kernel's overlap
@@ -14,7 +14,7 @@ recomputed from the stored positions, over all members and segments), the worst 
 (smallest ``r / sigma - 1`` in float64 over all members and segments; negative values down to
 ``-tau`` are float32 touching, see the test module's docstring) and ``tau`` itself.
 
-    python3 experiments/hard_cases.py            # large variants (about 10-20 min on 2 CPU cores)
+    python3 experiments/hard_cases.py            # large variants (about 20 min on 2 shared CPU cores)
     python3 experiments/hard_cases.py --quick    # the default-tier sizes, a few seconds each
     python3 experiments/hard_cases.py --cases wide_box tall_column
 """
@@ -70,10 +70,46 @@ def run_one(suite, name, size, segments):
         suite.run_case(case, segment=segment, on_segment=on_segment)
     except AssertionError as exc:  # a check failed: report it in the table, keep going
         status = "FAILED: " + str(exc).splitlines()[0][:200]
-    return dict(case=case.name, members=len(case.labels), spheres=case.scene.num_spheres, sweeps=case.sweeps,
+    return dict(key=name, case=case.name, members=len(case.labels), spheres=case.scene.num_spheres, sweeps=case.sweeps,
                 trial_moves=trials, overlaps=overlaps, outside=outside, nonfinite=nonfinite,
                 max_rel_energy_error=worst_energy, worst_contact_gap=worst_gap, tau=tau,
                 dtype=case.scene.dtype, seconds=time.perf_counter() - start, status=status)
+
+
+HEADER = ["key", "case", "members", "spheres", "dtype", "sweeps", "trial_moves", "overlaps", "outside", "nonfinite",
+          "max_rel_energy_error", "worst_contact_gap", "tau", "seconds", "status"]
+
+
+def write_tables(args, rows):
+    """Write the CSV and markdown tables; rows of cases not run this time are kept from the CSV."""
+    os.makedirs(args.out, exist_ok=True)
+    stem = "hard_cases_quick" if args.quick else "hard_cases"
+    path = os.path.join(args.out, stem + ".csv")
+    merged = {}
+    if os.path.exists(path):
+        with open(path, newline="") as handle:
+            for old in csv.DictReader(handle):
+                merged[old["key"]] = old
+    for r in rows:
+        merged[r["key"]] = {h: (f"{r[h]:.6g}" if isinstance(r[h], float) else r[h]) for h in HEADER}
+    with open(path, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=HEADER)
+        writer.writeheader()
+        for r in merged.values():
+            writer.writerow(r)
+    lines = [f"Hard cases, {'quick (default-tier sizes)' if args.quick else 'large variants'}; "
+             f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs. Each run checked after each of "
+             f"{args.segments} segments; gap = smallest r/sigma - 1 in float64 over all members and checks "
+             "(>= -tau is float32 touching).", "",
+             "| case | members x N | sweeps | trial moves | overlaps | max rel. energy error | worst contact gap "
+             "| tau | status |", "|---|---|---:|---:|---:|---:|---:|---:|---|"]
+    for r in merged.values():
+        lines.append(f"| {r['case']} | {r['members']} x {r['spheres']} | {int(r['sweeps']):,} | "
+                     f"{int(r['trial_moves']):,} | {r['overlaps']} | {float(r['max_rel_energy_error']):.1e} | "
+                     f"{float(r['worst_contact_gap']):+.1e} | {float(r['tau']):.1e} | {r['status']} |")
+    with open(os.path.join(args.out, stem + ".md"), "w") as handle:
+        handle.write("\n".join(lines) + "\n")
+    return lines
 
 
 def main(argv=None):
@@ -89,6 +125,7 @@ def main(argv=None):
     for name in args.cases:
         row = run_one(suite, name, size, args.segments)
         rows.append(row)
+        write_tables(args, rows)  # after every case: a long run that stops keeps what it has
         print(f"{row['case']:45s} {row['sweeps']:>9d} sweeps {row['trial_moves']:>12d} moves  overlaps "
               f"{row['overlaps']}  dE/E {row['max_rel_energy_error']:.2e}  gap {row['worst_contact_gap']:+.2e} "
               f"(tau {row['tau']:.1e})  {row['seconds']:.0f} s  {row['status']}", flush=True)
@@ -97,31 +134,12 @@ def main(argv=None):
         start = time.perf_counter()
         pairs = 200_000 if args.quick else 2_000_000
         accepted, rejected, worst, tau = suite.adversarial_contacts(label, pairs=pairs)
-        rows.append(dict(case=f"kernel test, adversarial pairs: {label}", members=1, spheres=2, sweeps=0,
+        rows.append(dict(key="adversarial: " + label, case=f"kernel test, adversarial pairs: {label}", members=1, spheres=2, sweeps=0,
                          trial_moves=accepted + rejected, overlaps=int(worst < -tau), outside=0, nonfinite=0,
                          max_rel_energy_error=0.0, worst_contact_gap=worst, tau=tau, dtype="float32",
                          seconds=time.perf_counter() - start, status="ok" if worst >= -tau else "FAILED"))
         print(f"{rows[-1]['case']:45s} {pairs} pairs, {accepted} accepted, worst gap {worst:+.2e} (tau {tau:.1e})")
-    os.makedirs(args.out, exist_ok=True)
-    header = ["case", "members", "spheres", "dtype", "sweeps", "trial_moves", "overlaps", "outside", "nonfinite",
-              "max_rel_energy_error", "worst_contact_gap", "tau", "seconds", "status"]
-    with open(os.path.join(args.out, "hard_cases.csv"), "w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(header)
-        for r in rows:
-            writer.writerow([r[h] if not isinstance(r[h], float) else f"{r[h]:.6g}" for h in header])
-    lines = [f"Hard cases, {'quick (default-tier sizes)' if args.quick else 'large variants'}; "
-             f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs. Checked after each of "
-             f"{args.segments} segments; gap = smallest r/sigma - 1 in float64 (>= -tau is float32 touching).", "",
-             "| case | members x N | sweeps | trial moves | overlaps | max rel. energy error | worst contact gap "
-             "| tau | status |", "|---|---|---:|---:|---:|---:|---:|---:|---|"]
-    for r in rows:
-        lines.append(f"| {r['case']} | {r['members']} x {r['spheres']} | {r['sweeps']:,} | {r['trial_moves']:,} | "
-                     f"{r['overlaps']} | {r['max_rel_energy_error']:.1e} | {r['worst_contact_gap']:+.1e} | "
-                     f"{r['tau']:.1e} | {r['status']} |")
-    with open(os.path.join(args.out, "hard_cases.md"), "w") as handle:
-        handle.write("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    print("\n".join(write_tables(args, rows)))
     return 0 if all(r["status"] == "ok" for r in rows) else 1
 
 

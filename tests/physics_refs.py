@@ -13,7 +13,7 @@ import math
 import numpy as np
 from scipy import optimize, stats
 
-# ----------------------------------------------------------------------------- bulk equations of state
+# ------------------------------------------------------------------ bulk equations of state
 HG_B = (9.0, -19.0, 47.0 / 3.0, -2.635232, -1.265575, 0.041212, 0.248245, -0.096495)
 
 
@@ -40,7 +40,7 @@ def box_side_for(n, eta, d=1.0):
     return (n * math.pi / 6.0 * d**3 / eta) ** (1.0 / 3.0)
 
 
-# ----------------------------------------------------------------------------- LDA sedimentation profile
+# ------------------------------------------------------------------ LDA sedimentation profile
 class LDAProfile:
     """Closed-form CS local-density profile of a hard-sphere column (validation.md 3.3).
 
@@ -87,7 +87,7 @@ def lda_density_at_pressure(beta_p):
     out = np.zeros_like(beta_p)
     for i, p in enumerate(beta_p):
         if p > 0:
-            eta = optimize.brentq(lambda e: 6.0 * e / math.pi * z_carnahan_starling(e) - p,
+            eta = optimize.brentq(lambda e, p=p: 6.0 * e / math.pi * z_carnahan_starling(e) - p,
                                   1e-300, 0.6, xtol=1e-15)
             out[i] = 6.0 * eta / math.pi
     return out
@@ -103,11 +103,11 @@ def layered_start(n, side, profile: LDAProfile, *, scale=1.0, seed=0):
     layer; ``scale`` about 0.92 starts near the measured mean height). This only shortens
     equilibration; no test result relies on it.
     """
-    m = int(math.floor(side / 1.05))
+    m = math.floor(side / 1.05)
     a = side / m
     per_layer = m * m
     min_gap = max(0.5, math.sqrt(max(0.0, 1.0 - 0.5 * a * a))) + 0.01
-    layers = int(math.ceil(n / per_layer))
+    layers = math.ceil(n / per_layer)
     counts = np.full(layers, per_layer)
     counts[-1] = n - per_layer * (layers - 1)
     cumulative = np.cumsum(counts) - 0.5 * counts
@@ -117,7 +117,8 @@ def layered_start(n, side, profile: LDAProfile, *, scale=1.0, seed=0):
     for k in range(layers):
         z[k] = heights[k] if k == 0 else max(heights[k], z[k - 1] + min_gap)
     rng = np.random.default_rng(seed)
-    grid = (np.stack(np.meshgrid(np.arange(m), np.arange(m), indexing="ij"), -1).reshape(-1, 2) + 0.5) * a
+    cells = np.stack(np.meshgrid(np.arange(m), np.arange(m), indexing="ij"), -1).reshape(-1, 2)
+    grid = (cells + 0.5) * a
     out = []
     for k in range(layers):
         shift = 0.5 * a * (k % 2)
@@ -127,7 +128,7 @@ def layered_start(n, side, profile: LDAProfile, *, scale=1.0, seed=0):
     return np.concatenate(out)
 
 
-# ----------------------------------------------------------------------------- estimators
+# ------------------------------------------------------------------ estimators
 def polynomial_intercept(x, y, degree=2, weights=None):
     """Least-squares polynomial in x; returns its value at x = 0."""
     return float(np.polynomial.polynomial.polyfit(x, y, degree, w=weights)[0])
@@ -150,8 +151,8 @@ def contact_density(counts, edges, snapshots, area, fit_max=0.05, degree=2):
 def contact_value_g(pair_counts, edges, snapshots, n, volume, fit_max=1.08, degree=2):
     """g(d+) from a pair-distance histogram: shells normalised with the exact shell volume.
 
-    ``pair_counts`` counts unordered pairs i < j; g_i = 2 counts_i / (snapshots n rho V_shell,i) with
-    rho = n / volume. A quadratic in (r - d) over [d, fit_max] is extrapolated to r = d = 1.
+    ``pair_counts`` counts unordered pairs i < j; g_i = 2 counts_i / (snapshots n rho V_shell,i)
+    with rho = n / volume. A quadratic in (r - d) over [d, fit_max] is extrapolated to r = d = 1.
     """
     counts = np.asarray(pair_counts, dtype=np.float64)
     shell = 4.0 * math.pi / 3.0 * (edges[1:] ** 3 - edges[:-1] ** 3)
@@ -188,7 +189,8 @@ def hotelling_two_sample(x, y):
     n1, p = x.shape
     n2 = y.shape[0]
     diff = x.mean(0) - y.mean(0)
-    pooled = ((n1 - 1) * np.cov(x, rowvar=False) + (n2 - 1) * np.cov(y, rowvar=False)) / (n1 + n2 - 2)
+    scatter = (n1 - 1) * np.cov(x, rowvar=False) + (n2 - 1) * np.cov(y, rowvar=False)
+    pooled = scatter / (n1 + n2 - 2)
     t2 = float(n1 * n2 / (n1 + n2) * diff @ np.linalg.solve(np.atleast_2d(pooled), diff))
     dof2 = n1 + n2 - p - 1
     f = t2 * dof2 / (p * (n1 + n2 - 2))

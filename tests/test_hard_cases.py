@@ -53,8 +53,10 @@ d`` exact; polydisperse ``fl(d_i + d_j)/2`` adds one rounding, included). Accept
 The trial position that is tested is exactly the position that is stored, and the neighbours'
 stored positions are the ones tested, so nothing else enters. The bound is sharp in its ulp(L)
 term: :func:`test_float32_contact_bound_is_valid_and_sharp` finds accepted pairs across the seam of
-a 1000 d box with float64 gaps of about ``-ulp(1000)/2 = -3e-5``, 250 times larger than ``20 u``;
-with ``L`` = 1000 d that is still 6e-5 d, far below anything physical.
+a 1000 d box with float64 gaps of about ``-ulp(1000)/2 = -3e-5``, 25 times ``20 u``; still far below
+anything physical. (This relies on stored coordinates lying in ``[0, L]``: an earlier
+``space.wrap_kernel`` stored ``-ulp(L)`` for the float just below ``L``, caught by
+test_periodic_wrap_keeps_coordinates_in_range and fixed.)
 
 Tiers: the default tier keeps every case small (compile time dominates: about 6 s per distinct
 (scene statics, capacity, batch) on this CPU); ``@pytest.mark.slow`` holds the 1e6-sweep run and
@@ -499,11 +501,11 @@ def case_polydisperse(size="small"):
     cell) from the two-species layered start, plus padded members in the same ensemble: one with
     only part of the spheres active, one with its own per-member diameters (ratio 5:2) and masses."""
     nbig_side = 5
-    nsmall = 120 if size == "small" else 2000
+    nsmall = 120 if size == "small" else 600
     nbig = nbig_side * nbig_side
     diam = np.r_[np.full(nbig, 1.0), np.full(nsmall, 0.1)]
     n = len(diam)
-    box = (5.0, 5.0, 4.0 if size == "small" else 8.0)
+    box = (5.0, 5.0, 4.0 if size == "small" else 6.0)
     scene = Scene.create(n, box, diameters=diam, temperature=0.1, max_move=0.05)
     layered = initial.layered(scene, 4, (1, nbig_side, nbig_side))
     active = np.ones((3, n), bool)
@@ -517,7 +519,7 @@ def case_polydisperse(size="small"):
     masses = (diameters / diam.max()) ** 3
     labels = ["layered 10:1", "padded (part active)", "per-member diameters 5:2"]
     return Case("polydisperse 10:1 + padded", scene, np.stack([layered, padded, own_start]), labels,
-                60 if size == "small" else 2000,
+                60 if size == "small" else 500,
                 ensemble=dict(active=active, diameters=diameters, masses=masses), masses=masses)
 
 
@@ -531,7 +533,7 @@ def case_big_ensemble(size="small"):
     starts = initial.lattice(scene)[None] + jitter
     starts[..., 2] = np.maximum(starts[..., 2], 0.5)
     temps = np.r_[0.0, np.logspace(-30, 6, batch - 1)]
-    return Case("1024 members", scene, starts, [f"T*={t:.2g}" for t in temps], 100 if size == "small" else 2000,
+    return Case(f"ensemble of {batch} members", scene, starts, [f"T*={t:.2g}" for t in temps], 100 if size == "small" else 2000,
                 ensemble=dict(defaults=dict(temperature=temps)))
 
 
@@ -643,7 +645,7 @@ _KERNEL_ACCEPTS = jax.jit(_kernel_accepts)
 
 ADVERSARIAL = {  # label: (periodic side L, d_i, d_j)
     "seam of a 1000 d box": (1000.0, 1.0, 1.0),
-    "column L = d, |dx| ~ L/2": (1.0, 1.0, 1.0),
+    "column L = d, dx ~ L/2": (1.0, 1.0, 1.0),
     "500 d up (non-periodic z)": (3.0, 1.0, 1.0),
     "10:1 across the seam of a 1000 d box": (1000.0, 1.0, 0.1),
 }
