@@ -1,0 +1,194 @@
+"""The thesis-reproduction studies (experiments/thesis_*.py, make_report.py) in miniature.
+
+Each study runs in a temporary directory at a size far below its reduced form (small beds, few
+passes) and its outputs are checked for presence and physical sanity:
+
+* packing fractions of the settled random beds in [0.50, 0.66]: a random monodisperse packing lies
+  between random loose packing (~0.55, minus a few hundredths for an unconverged T* = 0 pour and
+  for the small box; 2,000 passes of the thesis scene gave 0.53 here) and random close packing
+  (0.64, plus a margin for the bed-region estimate on a thin bed); an unsettled bed (the
+  random-insertion start is at ~0.17) fails the lower bound, a crystal (0.74) the upper;
+* coordination at 1.05 d in [4.5, 7.5]: a bed resting under gravity needs >= 3 contacts per
+  sphere and is near isostatic (6) once settled; the thesis reports 5.97 (pour) to 6.55 (shaken)
+  and a short pour here gives ~5; the band is +-1.5 around 6 to cover the unconverged bed and the
+  ~10-40 central spheres of a small bed (sampling spread of a mean of ~1.1 / sqrt(20) ~ 0.25);
+* zero overlaps, recomputed in float64 on the final beds.
+
+Default tests (no Monte Carlo, no jit compilation; 6 s at a load average of ~4, 88 s at ~20, on 2
+shared cores): the pour's analysis and
+output writer on the stored settled thesis bed (``experiments/results/thesis_settled_bed.npy``,
+1000 spheres after 20,000 athermal passes, from ``bench_sampler.py``), the report built from it,
+and argument validation. Marked ``slow`` (run with ``-m slow``; each compiles its own sampler
+programs; the anneal test took 277 s wall at a load average of ~17): the tiny pour + shake, the annealing study
+and the system-size study.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+sys.path.insert(0, str(EXPERIMENTS))
+
+import make_report
+import thesis_anneal
+import thesis_common as tc
+import thesis_pour
+import thesis_shake
+import thesis_sizes
+
+# A small bed: 250 spheres of d = 0.3 on a 1.8 x 1.8 floor (L = 6 d), about 6.5 d deep.
+TINY = ["--n", "250", "--floor", "1.8", "--replicas", "2", "--seed", "3"]
+PHI_RANGE = (0.50, 0.66)
+Z_RANGE = (4.5, 7.5)
+
+
+def _sane_bed(summary, replicas, phi_range=PHI_RANGE, z_range=Z_RANGE):
+    for rep in replicas:
+        assert rep["checks"]["overlapping_spheres"] == 0
+        assert rep["checks"]["min_gap"] >= 0.0
+        assert rep["checks"]["centres_below_floor"] == 0
+        assert phi_range[0] <= rep["bulk_packing_fraction"] <= phi_range[1]
+        assert z_range[0] <= rep["coordination"]["1.05"]["mean"] <= z_range[1]
+        # coordination grows with the tolerance (more partners within a wider shell)
+        z = [rep["coordination"][t]["mean"] for t in ("1.01", "1.05", "1.1")]
+        assert z[0] <= z[1] <= z[2]
+        # the distribution is a distribution: percentages of the central spheres
+        assert abs(sum(rep["coordination"]["1.05"]["percent"]) - 100.0) < 1e-6
+        # exact caps: plane growth never exceeds the densest packing anywhere in the bed
+        assert all(0.0 < p < 0.7405 for p in rep["plane_growth"]["packing_fraction"])
+        # a random packing: no crystal-like global bond order (fcc Q6 = 0.575)
+        assert rep["order"]["Q6_global"] < 0.3
+    assert summary["bulk_packing_fraction"]["n"] == len(replicas)
+
+
+SETTLED_BED = EXPERIMENTS / "results" / "thesis_settled_bed.npy"
+
+
+@pytest.fixture(scope="module")
+def stored_bed(tmp_path_factory):
+    """thesis_pour's writer on the stored settled bed (twice, as two 'replicas', one mirrored in
+    x so that the two differ but stay a valid periodic bed)."""
+    out = tmp_path_factory.mktemp("stored")
+    bed = np.load(SETTLED_BED)
+    mirrored = bed.copy()
+    mirrored[:, 0] = 3.0 - mirrored[:, 0]
+    args = thesis_pour.parser().parse_args([])
+    scene = thesis_pour.make_scene(args)
+    thesis_pour.write_results(out, scene, np.stack([bed, mirrored]), [20000, 20000], [False, False],
+                              {}, tc.Timer(), {"source": str(SETTLED_BED)}, form="stored", seed=0,
+                              trial_moves=0)
+    return out
+
+
+def test_pour_analysis_of_settled_bed(stored_bed):
+    _check_pour_outputs(stored_bed, 1000)
+
+
+def test_report_from_stored_bed(stored_bed, tmp_path):
+    report = tmp_path / "REPORT.md"
+    assert make_report.main(["--results", str(stored_bed), "--report", str(report)]) == 0
+    text = report.read_text()
+    for section in ("## Pour", "## Literature values", "## Why the numbers differ"):
+        assert section in text
+    assert "0.6366" in text and "5.97" in text  # literature and thesis values are in the tables
+    figures = sorted((tmp_path / "report_figures").glob("*.png"))
+    assert len(figures) >= 5 and all(f.stat().st_size > 1000 for f in figures)
+
+
+@pytest.fixture(scope="module")
+def poured(tmp_path_factory):
+    out = tmp_path_factory.mktemp("thesis")
+    payload = thesis_pour.main(TINY + ["--max-sweeps", "2000", "--window", "500", "--out", str(out)])
+    return out, payload
+
+
+@pytest.mark.slow
+def test_pour_outputs_and_physics(poured):
+    out, _ = poured
+    _check_pour_outputs(out, 250)
+
+
+def _check_pour_outputs(out, n):
+    data = json.loads((out / "thesis_pour.json").read_text())
+    assert data["study"] == "thesis_pour" and len(data["replicas"]) == 2
+    for name in ("pour_positions.npz", "pour_coordination.csv", "pour_g_code.csv"):
+        assert (out / name).is_file()
+    assert data["wall_time_s"]["total"] > 0 and data["machine"]["cpus"] >= 1
+    _sane_bed(data["summary"], data["replicas"])
+    for rep in data["replicas"]:
+        # the NN CDF is a CDF: non-decreasing, ending at most at 1
+        p = np.asarray(rep["nn_cdf"]["probability"])
+        assert np.all(np.diff(p) >= 0) and p[-1] <= 1.0 + 1e-12
+        # nearest neighbours are at or beyond contact, and the median close to it in a packing
+        assert 1.0 <= rep["nearest_neighbours"]["median_over_d"] < 1.05
+        # Voronoi neighbours (geometric) far outnumber contacts (~14 vs ~6)
+        assert 12.0 < rep["voronoi"]["mean_num_faces"] < 16.5
+    with np.load(out / "pour_positions.npz") as beds:
+        assert beds["positions"].shape == (2, n, 3)
+
+
+@pytest.mark.slow
+def test_shake_from_pour(poured):
+    out, _pour = poured
+    # a lifted bed needs hundreds of passes to resettle (downhill moves in a jammed bed are rarely
+    # accepted); with 100 passes per cycle the bed dilates cycle after cycle (measured)
+    payload = thesis_shake.main(TINY + ["--passes-10", "400", "--passes-12", "300", "--out", str(out)])
+    assert (out / "thesis_shake.json").is_file() and (out / "shake_phi_per_cycle.csv").is_file()
+    assert payload["poured_from"].endswith("pour_positions.npz")
+    for name, cycles in (("10_cycles", 10), ("12_cycles", 12)):
+        v = payload["variants"][name]
+        assert np.asarray(v["bulk_packing_fraction_per_cycle"]).shape == (cycles + 1, 2)
+        # Shaking with a few hundred passes per cycle *dilates* the bed (a rigid lift keeps the
+        # contacts; the bed resettles from the floor up, one rarely accepted move at a time).
+        # Measured: N = 1000, 10 x 200 passes: phi 0.536 -> 0.498, Z(1.05) 5.2 -> 3.5; 12 x 100:
+        # 0.475, Z 3.0; this tiny bed, 10 x 400: phi 0.50-0.52, Z 3.9-4.1. So the shaken bands
+        # are wider below: phi >= 0.45, and Z(1.05) >= 3, the minimum for spheres resting on
+        # others (each needs three supports) that the dilated beds still satisfy.
+        _sane_bed(v["summary"], v["replicas"], phi_range=(0.45, 0.66), z_range=(3.0, 7.5))
+
+
+def test_bad_arguments_name_the_parameter(tmp_path):
+    with pytest.raises(SystemExit, match="replicas"):
+        thesis_pour.main(["--replicas", "0", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="systems"):
+        thesis_sizes.main(["--systems", "64-0.75", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="scale"):
+        thesis_anneal.main(["--scale", "-1", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="results"):
+        make_report.main(["--results", str(tmp_path / "none"), "--report", str(tmp_path / "R.md")])
+
+
+@pytest.mark.slow
+def test_anneal_study(tmp_path):
+    payload = thesis_anneal.main(["--scale", "0.003", "--replicas", "2", "--out", str(tmp_path)])
+    assert (tmp_path / "thesis_anneal.json").is_file()
+    for box in payload["boxes"]:
+        stages = box["stages"]
+        assert [s["passes"] for s in stages] == sorted(s["passes"] for s in stages)
+        # at T* = 1.58 the beds are a hot barometric atmosphere (thesis: 0.249), far looser than
+        # after cooling; the quenched (not annealed) group is a settled bed throughout
+        first, last = stages[0], stages[-1]
+        assert first["annealed"]["mean"] < last["annealed"]["mean"] - 0.1
+        assert last["not_annealed"]["mean"] > 0.45
+        for group in ("annealed", "not_annealed"):
+            for rep in box["final"][group]["replicas"]:
+                assert rep["checks"]["overlapping_spheres"] == 0
+                assert 0.0 <= rep["order"]["q6_local"] <= 1.0
+
+
+@pytest.mark.slow
+def test_size_study(tmp_path):
+    payload = thesis_sizes.main(["--systems", "64:0.75,125:0.55", "--max-sweeps", "1500", "--replicas", "2",
+                                 "--out", str(tmp_path)])
+    assert (tmp_path / "thesis_sizes.json").is_file() and (tmp_path / "sizes.csv").is_file()
+    assert [r["n"] for r in payload["systems"]] == [64, 125]
+    for row in payload["systems"]:
+        assert row["overlapping_spheres"]["max"] == 0
+        assert PHI_RANGE[0] - 0.05 <= row["bed_packing_fraction"]["mean"] <= PHI_RANGE[1]
+        assert len(row["replicas"]) == 2
