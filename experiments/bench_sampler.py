@@ -81,7 +81,9 @@ def switches(args):
     base_rate = None
     print(f"{'switch':55s} {'trial/s':>10s} {'ratio':>6s}")
     for label, changes in variants:
-        scene = thesis_scene(**changes)
+        # The same skin for every variant (a scene without gravity would default to a thicker one),
+        # so that each row differs from the baseline by its switch only.
+        scene = thesis_scene(**changes, neighbour_skin=thesis_scene().neighbour_skin)
         st = starts
         if not scene.periodic[0]:
             # keep the bed legal against the new walls: drop spheres... instead clamp into (r, L - r)

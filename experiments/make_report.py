@@ -392,9 +392,11 @@ def report(data, made, fig_dir: Path, report_path: Path, results: Path, rebuilt:
               "rearrangements are rare), so reduced beds are looser than the thesis's, their contacts are less "
               "closed (larger NN gaps, lower coordination at the tight 1.01 d tolerance), and the comparison below "
               "is about the method, not a converged number. The full forms (`--replicas R` without `--reduced`) use "
-              "the thesis's pass counts; they were not run on this machine: at the 2e3-6e4 trial moves per second (including compilation) it "
-              "gave under a load average of 8-25, the full pour alone (3 replicas × 415,000 passes × 1000 spheres = "
-              "1.2e9 trial moves) would take days. They are meant for a GPU or an idle multi-core machine.", ""]
+              "the thesis's pass counts; they have not been run yet. The full pour (3 replicas x 415,000 passes x 1000 "
+              "spheres = 1.2e9 trial moves) takes about 15 minutes at the idle 1.7e6 trial moves / s of a 3-member "
+              "ensemble on this 2-core CPU, the 10 x 40,000-pass shake about as long again; the runs behind this "
+              "report were made while the machine was shared by several jobs (load average 8-25), at 2e3-6e4 trial "
+              "moves / s.", ""]
     L += ["## Literature values", "", table(("reference", "value"), LITERATURE), ""]
 
     pour, shake = data["thesis_pour"], data["thesis_shake"]

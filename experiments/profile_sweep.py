@@ -6,16 +6,15 @@ writes the sphere back. This script times one sweep per trial move while varying
 does, all on the same bed, in one process (ratios are what to read; absolute figures depend on the
 load of the machine):
 
-* the neighbour capacity K (the list's static width: 16, 32, 47 (what ``allocate`` picks here),
-  64, 96), so that ``time per trial = a + b K`` separates the fixed per-step cost ``a`` (loop,
-  table reads, write-back) from the per-neighbour cost ``b`` (gather and distance test);
+* the neighbour capacity K (the list's static width: the real largest count, 47 (what
+  ``allocate`` picks here), 64, 96, 128), which separates the fixed per-step cost (loop, table
+  reads, write-back) from the cost of each gathered block of neighbours;
 * the system size (N = 1000 and the 4 x 4 tiling of the bed, N = 16 000): the cost per trial
   must not grow with N;
 * the ensemble size B = 1, 4, 16, 64 (the batch-minor kernel vectorises across members).
 
-Capacities below the real neighbour count are legal here because the bed barely moves: the list
-simply lists fewer spheres (those runs are timing probes only, not physics; they are flagged as
-overflow and never rerun here). Every timed call is preceded by a compiled warm-up with exactly
+The neighbours are gathered in blocks of ``GATHER_BLOCK`` = 32, so the cost rises in steps at
+K = 33, 65, 97. Every timed call is preceded by a compiled warm-up with exactly
 its shapes.
 
     python3 experiments/profile_sweep.py [--sweeps 200] [--repeats 3]
@@ -33,6 +32,7 @@ import time
 import jax
 import numpy as np
 
+from hsjax import metropolis as mp
 from hsjax import run
 from hsjax.scene import thesis_scene
 
@@ -73,8 +73,12 @@ def main(argv=None):
     rows = []
     base = run.make_ensemble(scene, bed[None], seed=3)
     print(f"allocated K = {base.spec.capacity}; largest real neighbour count "
-          f"{int((np.asarray(base.state.neighbours[0]) < scene.num_spheres).sum(axis=1).max())}")
-    for capacity in (16, 32, base.spec.capacity, 64, 96):
+          f"{int((np.asarray(base.state.neighbours[0]) < scene.num_spheres).sum(axis=1).max())}; "
+          f"gather block {mp.GATHER_BLOCK}")
+    real_max = int((np.asarray(base.state.neighbours[0]) < scene.num_spheres).sum(axis=1).max())
+    # Only capacities that hold every listed neighbour: a truncated list lets spheres move into
+    # unlisted contacts, which makes the bed drift and rebuild every sweep (not a timing probe).
+    for capacity in sorted({real_max, base.spec.capacity, 64, 96, 128}):
         ens = with_capacity(base, capacity)
         rate = time_chunk(ens, args.sweeps, args.repeats)
         rows.append(dict(n=1000, batch=1, capacity=capacity, trial_moves_per_second=rate, us_per_trial=1e6 / rate))
@@ -92,11 +96,12 @@ def main(argv=None):
                          us_per_trial=1e6 / rate))
         print(f"N = 1000  B = {batch:2d} K = {ens.spec.capacity:3d}: {rate:10.3g} trial/s aggregate "
               f"({1e6 / rate:.3f} us/trial)", flush=True)
-    pts = [(r["capacity"], r["us_per_trial"]) for r in rows if r["batch"] == 1 and r["n"] == 1000]
-    k, t = np.array(pts, float).T
-    slope, intercept = np.polyfit(k, t, 1)
-    print(f"fit (N = 1000, B = 1): us/trial = {intercept:.3f} + {slope * 1e3:.2f}e-3 K "
-          f"(fixed per-step cost + per listed neighbour)")
+    pts = [(-(-r["capacity"] // mp.GATHER_BLOCK), r["us_per_trial"]) for r in rows
+           if r["batch"] == 1 and r["n"] == 1000]
+    blocks, t = np.array(pts, float).T
+    slope, intercept = np.polyfit(blocks, t, 1)
+    print(f"fit (N = 1000, B = 1): us/trial = {intercept:.3f} + {slope:.3f} x (gather blocks of "
+          f"{mp.GATHER_BLOCK})  (fixed per-step cost + per block)")
     print(f"load average at end {os.getloadavg()}")
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w", newline="") as handle:
