@@ -155,7 +155,11 @@ def allocate(scene, positions, active=None, *, margin: float = 1.3, minimum_dens
     cell_volume = side[0] * side[1] * side[2]
     expected_cell = minimum_density * 6.0 / math.pi / float(np.min(diam)) ** 3 * cell_volume * 1.15
     cell_capacity = int(math.ceil(max(cell_max * margin, min(expected_cell, n)))) + 2
-    if grid == (1, 1, 1):
+    stencil = math.prod(3 if g >= 3 else 1 for g in grid)
+    if grid == (1, 1, 1) or stencil * cell_capacity >= n:
+        # The 27-cell stencil would offer at least N candidates per sphere (coarse cells: a
+        # padded size scan's grid is sized by its largest member's cutoff): the O(N^2) build
+        # tests fewer pairs and skips the cell table.
         cell_capacity = 0  # brute force
     return NeighbourSpec(capacity=max(capacity, 1), grid=grid, cell_capacity=cell_capacity,
                          cell_side=side)

@@ -33,22 +33,38 @@ def _exact_sets(scene, pos, active=None):
 
 @pytest.mark.parametrize("poly", [False, True])
 def test_cell_build_equals_exact_pairs(poly):
+    # Large enough that the 27-cell stencil offers fewer candidates than N (else allocate picks
+    # the brute-force build, tested below against the cell build's sets).
     if poly:
-        diam = np.where(np.arange(300) % 3 == 0, 0.5, 0.3)
-        scene = Scene.create(300, (3.0, 3.0, 5.0), diameters=diam, max_move=0.05)
+        n = 1500
+        diam = np.where(np.arange(n) % 3 == 0, 0.5, 0.3)
+        scene = Scene.create(n, (6.0, 6.0, 5.0), diameters=diam, max_move=0.05)
     else:
-        scene = Scene.create(300, (3.0, 3.0, 5.0), 0.3)
+        n = 1000
+        scene = Scene.create(n, (3.0, 3.0, 5.0), 0.3)
     pos = initial.random_insertion(scene, 7)
-    active = np.ones(300, bool)
+    active = np.ones(n, bool)
     active[::17] = False
     spec = neighbours.allocate(scene, pos, active)
     assert spec.cell_capacity > 0  # the cell path, not brute force
     table, error = neighbours.build(scene, jnp.asarray(pos, jnp.float32), jnp.asarray(active), spec)
     assert int(error) == 0
-    assert _as_sets(table, 300) == _exact_sets(scene, pos, active)
+    assert _as_sets(table, n) == _exact_sets(scene, pos, active)
     brute, _ = neighbours.build_brute_force(scene, jnp.asarray(pos, jnp.float32), jnp.asarray(active),
                                             spec.capacity)
-    assert _as_sets(brute, 300) == _as_sets(table, 300)
+    assert _as_sets(brute, n) == _as_sets(table, n)
+
+
+def test_coarse_cells_fall_back_to_the_brute_force_build():
+    """When the stencil would offer >= N candidates (small N, or cells sized by a padded scan's
+    largest member) allocate picks the O(N^2) build; its lists are the exact pair sets."""
+    scene = Scene.create(300, (3.0, 3.0, 5.0), 0.3)
+    pos = initial.random_insertion(scene, 7)
+    spec = neighbours.allocate(scene, pos)
+    assert spec.cell_capacity == 0
+    table, error = neighbours.build(scene, jnp.asarray(pos, jnp.float32), jnp.ones(300, bool), spec)
+    assert int(error) == 0
+    assert _as_sets(table, 300) == _exact_sets(scene, pos)
 
 
 def test_overflow_is_flagged_not_silent():
