@@ -803,7 +803,9 @@ def test_hard_case_large(name):
 @pytest.mark.slow
 def test_checkerboard_cell_overflow_identical_physics():
     """Checkerboard cell capacity 1 on purpose: reallocation, then the same trajectory."""
-    scene = Scene.create(40, (4.0, 4.0, 4.0), 1.0, temperature=0.5, max_move=0.25, strategy="checkerboard")
+    # 40 spheres in 4 x 4 x 6 (phi 0.22): random insertion in a 4 d cube (phi 0.33) is near the
+    # random-sequential-addition limit and ran out of attempts.
+    scene = Scene.create(40, (4.0, 4.0, 6.0), 1.0, temperature=0.5, max_move=0.25, strategy="checkerboard")
     start = initial.random_insertion(scene, 0)[None]
     ample = run.run_sweeps(run.make_ensemble(scene, start, seed=2), 50, chunk=50)
     tight = run.make_ensemble(scene, start, seed=2)
