@@ -352,7 +352,7 @@ def _pour_shake(pour, shake, tag=""):
     return L
 
 
-def report(data, made, fig_dir: Path, report_path: Path, results: Path, rebuilt: str, longer=None) -> str:
+def report(data, made, fig_dir: Path, report_path: Path, results: Path, rebuilt: str, longers=()) -> str:
     rel = lambda p: Path(p).resolve().relative_to(report_path.parent.resolve()).as_posix()
     L = ["# hsjax against Park (1990): the thesis reproduced side by side", "",
          f"Rebuilt with `{rebuilt}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}. "
@@ -373,13 +373,15 @@ def report(data, made, fig_dir: Path, report_path: Path, results: Path, rebuilt:
         rows.append((name, d["form"], wall,
                      f"{m['backend']} ({m['cpus']} CPUs, {m['host']}); load avg at end "
                      f"{', '.join(f'{x:.1f}' for x in load) if load else 'n/a'}", f"`{d['command']}`"))
-    for name in ("thesis_pour", "thesis_shake"):
-        d = (longer or {}).get("data", {}).get(name)
-        if d:
-            m = d["machine"]
-            wall = f"{d['wall_time_s']['total']:.0f}" + (" (analysis only)" if d["form"].startswith("stored") else "")
-            rows.append((f"{name} (longer run)", d["form"], wall, f"{m['backend']} ({m['cpus']} CPUs, {m['host']}); "
-                         f"load avg at end {', '.join(f'{x:.1f}' for x in m['load_average'] or [])}", f"`{d['command']}`"))
+    for longer in longers:
+        for name in ("thesis_pour", "thesis_shake"):
+            d = longer["data"].get(name)
+            if d:
+                m = d["machine"]
+                wall = f"{d['wall_time_s']['total']:.0f}" + (" (analysis only)" if d["form"].startswith("stored") else "")
+                rows.append((f"{name} ({longer['label']})", d["form"], wall,
+                             f"{m['backend']} ({m['cpus']} CPUs, {m['host']}); load avg at end "
+                             f"{', '.join(f'{x:.1f}' for x in m['load_average'] or [])}", f"`{d['command']}`"))
     L += [table(("study", "form", "wall time [s]", "machine", "command"), rows), "",
           "The wall time includes insertion, the one-time jit compilation (~10-60 s per program on a loaded CPU) "
           "and the analysis; the phase split is in each JSON's `wall_time_s`. The development machine has 2 CPU "
@@ -405,7 +407,9 @@ def report(data, made, fig_dir: Path, report_path: Path, results: Path, rebuilt:
         if key in made:
             L += [f"![{key}]({rel(made[key])})", ""]
 
-    if longer and (longer["data"].get("thesis_pour") or longer["data"].get("thesis_shake")):
+    for longer in longers:
+        if not (longer["data"].get("thesis_pour") or longer["data"].get("thesis_shake")):
+            continue
         L += [f"## Longer runs (results in `{longer['label']}`)", "", longer["note"], ""]
         L += _pour_shake(longer["data"].get("thesis_pour"), longer["data"].get("thesis_shake"), tag=" (longer run)")
         for key in ("coordination", "spherical_growth", "plane_growth", "g_code", "nn_cdf", "shake_cycles"):
@@ -557,9 +561,11 @@ def main(argv=None) -> int:
     p.add_argument("--results", type=Path, default=HERE / "results" / "thesis", help="JSON results directory")
     p.add_argument("--report", type=Path, default=HERE / "REPORT.md", help="report path")
     p.add_argument("--figures", type=Path, default=None, help="figure directory (default <report dir>/report_figures)")
-    p.add_argument("--longer", type=Path, default=None,
-                   help="optional second results directory (longer pour / shake runs) reported in its own section")
-    p.add_argument("--longer-note", type=str, default="", help="a sentence describing the --longer runs")
+    p.add_argument("--longer", type=Path, action="append", default=None,
+                   help="a further results directory (longer pour / shake runs) reported in its own section; "
+                        "may be repeated")
+    p.add_argument("--longer-note", type=str, action="append", default=None,
+                   help="a sentence describing each --longer directory, in the same order")
     args = p.parse_args(argv)
     fig_dir = args.figures or args.report.parent / "report_figures"
     if args.run:
@@ -575,15 +581,16 @@ def main(argv=None) -> int:
     made = figures(data, fig_dir)
     rebuilt = "python3 experiments/make_report.py" + (" --run" if args.run else "") + \
               (" --reduced" if args.reduced and args.run else "")
-    longer = None
-    if args.longer is not None:
-        ldata = load(args.longer)
+    longers = []
+    notes = list(args.longer_note or [])
+    for i, path in enumerate(args.longer or []):
+        ldata = load(path)
         lmade = figures({**{k: None for k in STUDIES}, "thesis_pour": ldata["thesis_pour"],
-                         "thesis_shake": ldata["thesis_shake"]}, fig_dir / "longer")
-        label = str(args.longer.resolve().relative_to(REPO)) if args.longer.resolve().is_relative_to(REPO) else str(args.longer)
-        longer = {"data": ldata, "made": lmade, "label": label, "note": args.longer_note}
+                         "thesis_shake": ldata["thesis_shake"]}, fig_dir / ("longer" if i == 0 else f"longer{i + 1}"))
+        label = str(path.resolve().relative_to(REPO)) if path.resolve().is_relative_to(REPO) else str(path)
+        longers.append({"data": ldata, "made": lmade, "label": label, "note": notes[i] if i < len(notes) else ""})
         rebuilt += f" --longer {label}"
-    report(data, made, fig_dir, args.report, args.results, rebuilt, longer)
+    report(data, made, fig_dir, args.report, args.results, rebuilt, longers)
     print(f"wrote {args.report} and {len(made)} figures in {fig_dir}")
     return 0
 
