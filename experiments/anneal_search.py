@@ -55,10 +55,12 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
+sys.path.insert(0, HERE)  # thesis_common, the experiments' shared helpers
 
 from hsjax import initial, protocols, run, schedules
 from hsjax.analysis import bed_top_height, bulk_packing_fraction, steinhardt_order
 from hsjax.scene import Scene
+from thesis_common import format_stat, load_average, replica_stats
 
 DEFAULT_OUT = os.path.join(HERE, "results", "past_thesis")
 T_END = schedules.THESIS_TEMPERATURES[-1]  # 0.00211, the thesis's last stage
@@ -175,14 +177,6 @@ def measure(ens) -> dict:
                 energy=energy.tolist())
 
 
-def _stats(values) -> dict:
-    v = np.asarray(values, np.float64)
-    v = v[np.isfinite(v)]
-    std = float(np.std(v, ddof=1)) if len(v) > 1 else math.nan
-    return dict(mean=float(np.mean(v)) if len(v) else math.nan, std=std,
-                sem=std / math.sqrt(len(v)) if len(v) > 1 else math.nan, count=len(v))
-
-
 def pareto_front(points) -> list:
     """Indices of the admissible points not dominated by another admissible point (fewer or equal
     sweeps and a higher or equal mean packing fraction, one of them strictly), sorted by sweeps.
@@ -202,11 +196,6 @@ def pareto_front(points) -> list:
 
 
 # --------------------------------------------------------------------------- main
-def _load() -> list:
-    try:
-        return [float(v) for v in os.getloadavg()]
-    except OSError:  # pragma: no cover
-        return []
 
 
 def _insert(scene, seed: int, tries: int = 5) -> np.ndarray:
@@ -241,7 +230,7 @@ def run_search(args) -> dict:
         wall = time.perf_counter() - tick
         m = measure(res.run.ensemble)
         calls.append(dict(budget=int(budget), members=batch, wall_s=wall, trial_moves=res.run.trial_moves,
-                          first_call_includes_compile=bi == 0, load_average=_load()))
+                          first_call_includes_compile=bi == 0, load_average=load_average()))
         print(f"budget {budget}: {batch} members, {wall:.1f} s", flush=True)
         for k, (family, start, sched) in enumerate(scheds):
             sel = np.nonzero(res.members == k)[0]
@@ -249,8 +238,8 @@ def run_search(args) -> dict:
                 budget=int(budget), family=family, start=start, label=sched.label,
                 schedule=sched.to_dict(),
                 final_temperature=float(sched.table()[-1]),
-                phi_bulk=_stats(np.asarray(m["phi_bulk"])[sel]), phi_bed=_stats(np.asarray(m["phi_bed"])[sel]),
-                q6=_stats(np.asarray(m["q6"])[sel]), q6_global=_stats(np.asarray(m["q6_global"])[sel]),
+                phi_bulk=replica_stats(np.asarray(m["phi_bulk"])[sel]), phi_bed=replica_stats(np.asarray(m["phi_bed"])[sel]),
+                q6=replica_stats(np.asarray(m["q6"])[sel]), q6_global=replica_stats(np.asarray(m["q6_global"])[sel]),
                 overlaps=int(np.sum(np.asarray(m["overlaps"])[sel])),
                 values=dict(phi_bulk=np.asarray(m["phi_bulk"])[sel].tolist(),
                             phi_bed=np.asarray(m["phi_bed"])[sel].tolist(),
@@ -288,7 +277,7 @@ def run_search(args) -> dict:
                                 phi_bulk=rows[i]["phi_bulk"]["mean"]) for i in front],
         best=best, calls=calls, wall_s=time.perf_counter() - t_all,
         machine=dict(platform=platform.platform(), cpus=os.cpu_count(), python=platform.python_version(),
-                     load_average_end=_load()),
+                     load_average_end=load_average()),
     )
 
 
@@ -337,13 +326,6 @@ def plot(result, path):
     plt.close(fig)
 
 
-def _fmt(st, digits=3):
-    if not math.isfinite(st["mean"]):
-        return "n/a"
-    sem = st["sem"]
-    return f"{st['mean']:.{digits}f} ± {sem:.{digits}f}" if math.isfinite(sem) else f"{st['mean']:.{digits}f}"
-
-
 def markdown(result, figure_rel) -> str:
     s, q = result["scene"], result["q6"]
     lines = [
@@ -376,8 +358,8 @@ def markdown(result, figure_rel) -> str:
     ]
     for r in result["rows"]:
         name = "pour (T* = 0)" if r["family"] == "pour" else f"{r['family']} from T*0 = {r['start']:g}"
-        lines.append(f"| {r['budget']} | {name} | {_fmt(r['phi_bulk'])} | {_fmt(r['phi_bed'])} | "
-                     f"{_fmt(r['q6'])} | {'yes' if r['admissible'] else 'no'} | {'**yes**' if r['pareto'] else ''} |")
+        lines.append(f"| {r['budget']} | {name} | {format_stat(r['phi_bulk'])} | {format_stat(r['phi_bed'])} | "
+                     f"{format_stat(r['q6'])} | {'yes' if r['admissible'] else 'no'} | {'**yes**' if r['pareto'] else ''} |")
     lines += ["", f"![Packing fraction against budget]({figure_rel})", "", "**Interpretation.**"]
     lines += interpretation(result)
     lines.append("")
@@ -405,11 +387,11 @@ def interpretation(result) -> list:
                        "not a resolved gain with these replicas")
         start = "" if best["family"] == "pour" else f" from T*0 = {best['start']:g}"
         out.append(f"- {budget} sweeps: densest admissible schedule {best['family']}{start}, packing fraction "
-                   f"{_fmt(best['phi_bulk'])}, q6 {_fmt(best['q6'])}; it {verdict}.")
+                   f"{format_stat(best['phi_bulk'])}, q6 {format_stat(best['q6'])}; it {verdict}.")
     excluded = [r for r in rows if not r["admissible"]]
     for r in excluded:
         out.append(f"- Excluded as partly crystalline: {r['family']} from T*0 = {r['start']:g} at {r['budget']} "
-                   f"sweeps, packing fraction {_fmt(r['phi_bulk'])} but q6 {_fmt(r['q6'])} >= "
+                   f"sweeps, packing fraction {format_stat(r['phi_bulk'])} but q6 {format_stat(r['q6'])} >= "
                    f"{result['q6']['threshold']:.3f}. The densest packings in this commensurate box start "
                    "to order, as the thesis's L = 4 d set-up invites (seed-spec 6).")
     k = len({(r["family"], r["start"]) for r in rows})
@@ -423,7 +405,7 @@ def interpretation(result) -> list:
                    f"{worst['start']:g} d) spends much of a short budget on a gas that must first "
                    "re-condense (cosine decay, which stays near T*0 longest, suffers most): the worst such "
                    f"entry is {worst['family']} at {worst['budget']} sweeps, "
-                   f"{_fmt(worst['phi_bulk'])}.")
+                   f"{format_stat(worst['phi_bulk'])}.")
     out.append("- The thesis's 0.618 (annealed, 680,000 passes) and 0.565 (pour, 550,000 passes) come from "
                "runs 50-700 times longer than these budgets and from an unstated density measure; "
                "they are drawn for orientation, not as a comparison of equals.")

@@ -46,10 +46,12 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
+sys.path.insert(0, HERE)  # thesis_common, the experiments' shared helpers
 
 from hsjax import initial, protocols, run
 from hsjax.analysis import bed_top_height, segregation
 from hsjax.scene import Scene
+from thesis_common import format_stat, load_average, replica_stats
 
 DEFAULT_OUT = os.path.join(HERE, "results", "past_thesis")
 D_SMALL = 0.3  # in, the thesis's sphere
@@ -126,28 +128,13 @@ def overlap_report(scene, frames) -> dict:
                 frames_checked=int(frames.shape[0] * frames.shape[1]))
 
 
-def _stats(v) -> dict:
-    v = np.asarray(v, np.float64)
-    v = v[np.isfinite(v)]
-    std = float(np.std(v, ddof=1)) if len(v) > 1 else math.nan
-    return dict(mean=float(np.mean(v)) if len(v) else math.nan, std=std,
-                sem=std / math.sqrt(len(v)) if len(v) > 1 else math.nan, count=len(v))
-
-
-def _load():
-    try:
-        return [float(v) for v in os.getloadavg()]
-    except OSError:  # pragma: no cover
-        return []
-
-
 def run_study(args) -> dict:
     """The intruder study for ``args.ratio``, then the same protocol for each control ratio."""
     t0 = time.perf_counter()
     main = run_ratio(args, args.ratio)
     main["controls"] = [run_ratio(args, r) for r in args.controls]
     main["wall_s"]["total"] = time.perf_counter() - t0
-    main["machine"]["load_average_end"] = _load()
+    main["machine"]["load_average_end"] = load_average()
     return main
 
 
@@ -181,10 +168,10 @@ def run_ratio(args, ratio) -> dict:
         slopes = [float(np.polyfit(cycles, rise[:, r], 1)[0]) for r in range(rise.shape[1])]
         per_amp.append(dict(
             amplitude=float(amp), amplitude_over_d=float(amp / D_SMALL),
-            rise=[_stats(row) for row in rise], index=[_stats(row) for row in obs["index"][:, sel]],
-            centre_over_top=[_stats(row) for row in obs["centre_over_top"][:, sel]],
-            bed_top=[_stats(row) for row in obs["bed_top"][:, sel]],
-            rise_per_cycle=_stats(slopes), rise_per_cycle_values=slopes,
+            rise=[replica_stats(row) for row in rise], index=[replica_stats(row) for row in obs["index"][:, sel]],
+            centre_over_top=[replica_stats(row) for row in obs["centre_over_top"][:, sel]],
+            bed_top=[replica_stats(row) for row in obs["bed_top"][:, sel]],
+            rise_per_cycle=replica_stats(slopes), rise_per_cycle_values=slopes,
             values=dict(rise=rise.T.tolist(), index=obs["index"][:, sel].T.tolist())))
     return dict(
         scene=dict(num_small=args.num_small, d=D_SMALL, intruder_diameter=float(diam[0]), ratio=float(ratio),
@@ -196,7 +183,7 @@ def run_ratio(args, ratio) -> dict:
                                        shake_including_compile=shake_s),
         trial_moves=int(poured.run.trial_moves + shaken.run.trial_moves),
         machine=dict(platform=platform.platform(), cpus=os.cpu_count(), python=platform.python_version(),
-                     load_average_end=_load()))
+                     load_average_end=load_average()))
 
 
 def plot(result, path):
@@ -237,12 +224,6 @@ def plot(result, path):
     plt.close(fig)
 
 
-def _fmt(st, digits=3):
-    if not math.isfinite(st["mean"]):
-        return "n/a"
-    return f"{st['mean']:.{digits}f} ± {st['sem']:.{digits}f}" if math.isfinite(st["sem"]) else f"{st['mean']:.{digits}f}"
-
-
 def markdown(result, figure_rel) -> str:
     s, o = result["scene"], result["overlaps"]
     amps = ", ".join(f"{a['amplitude_over_d']:g} d" for a in result["amplitudes"])
@@ -273,14 +254,14 @@ def markdown(result, figure_rel) -> str:
             n = len(entry["rise"])
             for c in sorted({0, n // 2, n - 1}):
                 lines.append(f"| {res['scene']['ratio']:g} d | {entry['amplitude_over_d']:g} d | {c} | "
-                             f"{_fmt(entry['rise'][c])} | {_fmt(entry['centre_over_top'][c])} | "
-                             f"{_fmt(entry['index'][c])} |")
+                             f"{format_stat(entry['rise'][c])} | {format_stat(entry['centre_over_top'][c])} | "
+                             f"{format_stat(entry['index'][c])} |")
     lines += ["", "| D | A | rise per cycle (least-squares slope over all cycles, mean ± s.e. over replicas) |",
               "|---|---|---|"]
     for res in runs:
         for entry in res["amplitudes"]:
             lines.append(f"| {res['scene']['ratio']:g} d | {entry['amplitude_over_d']:g} d | "
-                         f"{_fmt(entry['rise_per_cycle'], 4)} |")
+                         f"{format_stat(entry['rise_per_cycle'], 4)} |")
     lines += ["", f"![Intruder rise and segregation index per cycle]({figure_rel})", "", "**Interpretation.**"]
     for entry in result["amplitudes"]:
         first, last = entry["rise"][0], entry["rise"][-1]
@@ -299,7 +280,7 @@ def markdown(result, figure_rel) -> str:
                        f"(change {diff:+.2f} ± {err:.2f})")
         s_last = entry["index"][-1]
         lines.append(f"- A = {entry['amplitude_over_d']:g} d: {verdict}; S goes from "
-                     f"{_fmt(entry['index'][0], 2)} to {_fmt(s_last, 2)}.")
+                     f"{format_stat(entry['index'][0], 2)} to {format_stat(s_last, 2)}.")
     for res in result.get("controls", []):
         for entry in res["amplitudes"]:
             sl = entry["rise_per_cycle"]
@@ -311,7 +292,7 @@ def markdown(result, figure_rel) -> str:
             else:
                 ratio = "; not resolved from zero (within two standard errors)"
             lines.append(f"- Control D = {res['scene']['ratio']:g} d (a tagged sphere starting on the floor, "
-                         f"same protocol), A = {entry['amplitude_over_d']:g} d: {_fmt(sl, 4)} per cycle{ratio}.")
+                         f"same protocol), A = {entry['amplitude_over_d']:g} d: {format_stat(sl, 4)} per cycle{ratio}.")
     if result.get("controls"):
         lines.append("- The control separates size segregation from the plain mixing a shaken bed does to any "
                      "sphere: only the part of the intruder's rise above the control's is due to its size.")

@@ -117,6 +117,30 @@ def machine_info() -> dict:
                 "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
 
+def replica_stats(values) -> dict:
+    """Mean, sample standard deviation, standard error and count of the finite ``values``."""
+    v = np.asarray(values, np.float64)
+    v = v[np.isfinite(v)]
+    std = float(np.std(v, ddof=1)) if len(v) > 1 else math.nan
+    return dict(mean=float(np.mean(v)) if len(v) else math.nan, std=std,
+                sem=std / math.sqrt(len(v)) if len(v) > 1 else math.nan, count=len(v))
+
+
+def format_stat(st, digits=3) -> str:
+    """``mean ± sem`` of a :func:`replica_stats` dict (``n/a`` without finite values)."""
+    if not math.isfinite(st["mean"]):
+        return "n/a"
+    return f"{st['mean']:.{digits}f} ± {st['sem']:.{digits}f}" if math.isfinite(st["sem"]) else f"{st['mean']:.{digits}f}"
+
+
+def load_average() -> list:
+    """The 1, 5 and 15 minute load averages ([] where the platform has none)."""
+    try:
+        return [float(v) for v in os.getloadavg()]
+    except OSError:  # pragma: no cover
+        return []
+
+
 def command_line() -> str:
     return "python3 " + " ".join([os.path.relpath(sys.argv[0], REPO)] + sys.argv[1:])
 
