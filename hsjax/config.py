@@ -13,7 +13,8 @@ Contract (keys are case-sensitive; unknown keys are an error)::
     seed = 0
     dtype = "float32"               # or "float64"
     strategy = "sequential"         # or "checkerboard"
-    # optional: gravity_strength, masses, reference_diameter, neighbour_skin, thermal
+    # optional: gravity_strength, masses, reference_diameter, neighbour_skin, thermal,
+    # neighbour_list ("auto", "verlet" or "all_pairs")
 
     [init]
     method = "random"               # "random" | "lattice" | "layered" | "file"
@@ -59,7 +60,7 @@ __all__ = ["ConfigError", "RunSpec", "InitSpec", "ProtocolSpec", "load_scene_fil
 SCENE_KEYS = {
     "n", "box", "diameter", "diameters", "periodic", "ceiling", "gravity", "gravity_strength",
     "temperature", "thermal", "max_move", "masses", "reference_diameter", "dtype", "strategy",
-    "neighbour_skin",
+    "neighbour_skin", "neighbour_list",
 }
 TOP_KEYS = SCENE_KEYS | {"seed", "init", "protocol", "replicas"}
 INIT_METHODS = {
@@ -215,7 +216,7 @@ def parse_config(data: dict, source: Optional[str] = None) -> RunSpec:
     scene_args = {k: v for k, v in data.items() if k in SCENE_KEYS and k not in ("n", "box")}
     if "periodic" in scene_args and not isinstance(scene_args["periodic"], list):
         raise ConfigError(f"periodic: expected a list of three booleans, got {scene_args['periodic']!r}")
-    for key in ("dtype", "strategy"):
+    for key in ("dtype", "strategy", "neighbour_list"):
         if key in scene_args and not isinstance(scene_args[key], str):
             raise ConfigError(f"{key}: expected a string, got {scene_args[key]!r}")
     try:

@@ -243,6 +243,15 @@ def _sequential_core(scene, order, displacement, log_u, positions, active, neigh
         tables["nbr_flat"] = nbr_t * batch + member[None, None, :]
     if scene.has_gravity:
         tables["w_i"] = jnp.transpose(weights) * params.gravity_strength[None, :]
+    all_pairs = num_neighbours == 0
+    if all_pairs:
+        # Capacity 0 means "no list: test every slot" (see overlaps_all_pairs). Tables over the
+        # N slots plus the NaN padding row, batch-minor like ``flat``.
+        del tables["nbr_index"]
+        tables.pop("nbr_flat", None)
+        present = jnp.concatenate([jnp.transpose(active), jnp.zeros((1, batch), bool)])  # (N + 1, B)
+        diam_all = jnp.concatenate([jnp.transpose(diameters), jnp.zeros((1, batch), dtype)])
+        slot_ids = jnp.arange(n + 1, dtype=jnp.int32)
     contact2 = None if poly else (diameters[0, 0] ** 2).astype(dtype)
     bounds = None
     if not poly:
@@ -257,6 +266,8 @@ def _sequential_core(scene, order, displacement, log_u, positions, active, neigh
         squeeze = lambda a: a.reshape(a.shape[:-1])  # noqa: E731
         flat, side, inverse_side, ez = map(squeeze, (flat, side, inverse_side, ez))
         tables = {k: squeeze(v) for k, v in tables.items()}
+        if all_pairs:
+            present, diam_all = squeeze(present), squeeze(diam_all)
         xs = {k: (squeeze(v) if k != "i" else v) for k, v in xs.items()}
         if bounds is not None:
             bounds = (squeeze(bounds[0]), squeeze(bounds[1]))
@@ -270,7 +281,26 @@ def _sequential_core(scene, order, displacement, log_u, positions, active, neigh
         trial = old + x["du"]
         if any_periodic:
             trial = space.wrap_kernel(trial, side, inverse_side)
+        def overlaps_all_pairs(trial):
+            # No list: the trial is tested against every slot (padding and inactive slots are NaN,
+            # so they never overlap; the sphere itself is excluded by index). Dense, gather-free
+            # vector work: for small N it beats any list and never needs a rebuild.
+            others = flat.reshape((n + 1, 3) + tail)
+            dr = others - trial[None]
+            if any_periodic:
+                dr = space.minimum_image_kernel(dr, side[None], inverse_side[None])
+            r2 = jnp.sum(dr * dr, axis=1)  # (N + 1,) + tail
+            if poly:
+                contact = 0.5 * (x["d_i"][None] + diam_all)
+                close = r2 < contact * contact
+            else:
+                close = r2 < contact2
+            not_self = (slot_ids != i).reshape((n + 1,) + (1,) * len(tail))
+            return jnp.any(close & present & not_self, axis=0)
+
         def overlaps(trial):
+            if num_neighbours == 0:
+                return overlaps_all_pairs(trial)
             # Neighbours in blocks of at most GATHER_BLOCK: XLA:CPU's gather fusion is several
             # times slower per element beyond about 100 gathered elements (measured: 0.62 ms per
             # 1000 trials at K = 32, 2.3 ms at K = 40).
@@ -558,6 +588,9 @@ def maybe_rebuild(scene, spec: nbr_lib.NeighbourSpec, state: PackingState, param
     miss a contact pay for a build. The whole scan sits behind one more scalar ``cond`` on "any
     member", so sweeps without rebuilds pay nothing. Rebuilding never changes a trajectory.
     """
+    if spec.capacity == 0:
+        # All pairs: no list to keep valid, and no skin limits delta.
+        return state, jnp.zeros(state.sweep.shape, bool)
     if diameters is None:
         diameters = jnp.broadcast_to(scene.diameters, state.active.shape)
     need = jax.vmap(lambda s, m, d: nbr_lib.needs_rebuild(scene, s.positions, s.reference_positions,
@@ -609,7 +642,7 @@ def _build_batch(scene, positions, active, diameters, *, spec):
 
 
 def ensemble_init(scene, positions, active=None, spec: Optional[nbr_lib.NeighbourSpec] = None,
-                  diameters=None):
+                  diameters=None, all_pairs=None):
     """Batched initial state from (B, N, 3) positions (host side: allocates the capacities).
 
     Returns:
@@ -627,7 +660,8 @@ def ensemble_init(scene, positions, active=None, spec: Optional[nbr_lib.Neighbou
     diam = jnp.broadcast_to(jnp.asarray(scene.diameters if diameters is None else diameters, dtype),
                             (batch, scene.num_spheres))
     if spec is None:
-        spec = nbr_lib.allocate(scene, np.asarray(pos), np.asarray(act), diameters=np.asarray(diam))
+        spec = nbr_lib.allocate(scene, np.asarray(pos), np.asarray(act), diameters=np.asarray(diam),
+                                all_pairs=all_pairs)
     neighbours, error = _build_batch(scene, pos, act, diam, spec=spec)
     state = PackingState(
         positions=pos,

@@ -21,6 +21,14 @@ neighbours it needs, so each member's skin scales with its own largest diameter:
 the scene's largest sphere). Its trial steps must then obey ``2 sqrt(3) delta_b < skin_b``; the
 sweep flags :data:`~hsjax.state.ERROR_MAX_MOVE` otherwise, and the driver raises.
 
+All pairs. A spec with ``capacity == 0`` stores no list at all: the sequential kernel then tests
+each trial against every slot (a dense, gather-free vector operation) and nothing is ever
+rebuilt, so no skin constrains ``delta``. For small systems this is the faster design: at N = 64
+an ensemble of 8 runs 3x faster per trial than through a list, and a hot or falling small system
+(which rebuilds its list before nearly every sweep) pays no builds at all
+(``experiments/bench_all_pairs.py``). :func:`allocate` picks it for sequential scenes with at most
+:data:`ALL_PAIRS_MAX_SPHERES` spheres unless told otherwise.
+
 The cell list clips the cell index on non-periodic axes, so the end cells are open-ended: a pair
 closer than one cell side always lies in the same or adjacent cells, wherever the spheres are.
 """
@@ -38,6 +46,7 @@ from . import space
 from .state import ERROR_CELL_OVERFLOW, ERROR_NEIGHBOUR_OVERFLOW
 
 __all__ = [
+    "ALL_PAIRS_MAX_SPHERES",
     "NeighbourSpec",
     "allocate",
     "build",
@@ -49,11 +58,19 @@ __all__ = [
 ]
 
 
+ALL_PAIRS_MAX_SPHERES = 128
+"""Largest N for which :func:`allocate` chooses the list-free all-pairs kernel by default.
+
+Measured on the 2-core CPU (``experiments/bench_all_pairs.py``): all pairs beats the Verlet list
+per trial up to about N = 125 for ensembles (3-5x at N = 64, B >= 8), and falls behind it by
+N = 216 where the dense test of every slot outgrows the gathered list."""
+
+
 class NeighbourSpec(NamedTuple):
     """Static shape of the neighbour structure (hashable; part of the compiled program).
 
     Attributes:
-        capacity: K, neighbours stored per sphere.
+        capacity: K, neighbours stored per sphere; 0 means no list (all pairs, see module doc).
         grid: cells per axis of the build-time cell list (1 on an axis means "no binning").
         cell_capacity: spheres per cell of the build-time cell list (0 = brute force O(N^2)).
         cell_side: (3,) cell side per axis [length], as host floats.
@@ -116,7 +133,7 @@ def _grid_for(scene) -> Tuple[Tuple[int, int, int], Tuple[float, float, float]]:
 
 
 def allocate(scene, positions, active=None, *, margin: float = 1.3, minimum_density: float = 0.64,
-             diameters=None) -> NeighbourSpec:
+             diameters=None, all_pairs=None) -> NeighbourSpec:
     """Choose static capacities on the host from one (or a batch of) configuration(s).
 
     ``K`` is the larger of the observed maximum times ``margin`` and the count expected at packing
@@ -126,7 +143,24 @@ def allocate(scene, positions, active=None, *, margin: float = 1.3, minimum_dens
         scene: the :class:`~hsjax.scene.Scene`.
         positions: (N, 3) or (B, N, 3) [length].
         active: optional (N,) or (B, N) bool.
+        all_pairs: ``True`` for no list (``capacity = 0``, sequential strategy only), ``False``
+            for a Verlet list, ``None`` (default) for the scene's ``neighbour_list`` (``"auto"``:
+            all pairs when ``N <=`` :data:`ALL_PAIRS_MAX_SPHERES` and the strategy is sequential).
     """
+    if all_pairs not in (None, True, False):
+        raise ValueError(f"all_pairs: expected None, True or False, got {all_pairs!r}")
+    if all_pairs and scene.strategy != "sequential":
+        raise ValueError(f"all_pairs: the list-free kernel exists for strategy 'sequential' only, "
+                         f"the scene's strategy is {scene.strategy!r}")
+    if all_pairs is None:
+        choice = getattr(scene, "neighbour_list", "auto")
+        if choice == "auto":
+            all_pairs = scene.strategy == "sequential" and scene.num_spheres <= ALL_PAIRS_MAX_SPHERES
+        else:
+            all_pairs = choice == "all_pairs"
+    if all_pairs:
+        grid, side = _grid_for(scene)
+        return NeighbourSpec(capacity=0, grid=grid, cell_capacity=0, cell_side=side)
     pos = np.asarray(positions, dtype=np.float64)
     if pos.ndim == 2:
         pos = pos[None]
@@ -287,8 +321,11 @@ def build(scene, positions, active, spec: NeighbourSpec, diameters=None):
         diameters: optional (N,) per-member diameters (padded size scans); default the scene's.
 
     Returns:
-        ``(neighbours (N, K) int32 with padding N, error int32 bitmask)``.
+        ``(neighbours (N, K) int32 with padding N, error int32 bitmask)``; ``(N, 0)`` and no error
+        for an all-pairs spec (``capacity == 0``).
     """
+    if spec.capacity == 0:
+        return jnp.zeros((scene.num_spheres, 0), jnp.int32), jnp.zeros((), jnp.int32)
     if spec.cell_capacity == 0:
         return build_brute_force(scene, positions, active, spec.capacity, diameters)
     n = scene.num_spheres
@@ -304,15 +341,17 @@ def build(scene, positions, active, spec: NeighbourSpec, diameters=None):
     periodic = jnp.asarray(scene.periodic)
     coords = jnp.where(periodic, jnp.mod(coords, grid_arr), jnp.clip(coords, 0, grid_arr - 1))
     cell_id = (coords[:, 0] * grid[1] + coords[:, 1]) * grid[2] + coords[:, 2]
-    cell_id = jnp.where(active, cell_id, num_cells)  # inactive spheres go to a dropped bin
+    # Inactive spheres go to bin num_cells + 1, past the table's last row (num_cells, the empty
+    # "outside" cell): they are never candidates, so a row's test gathers no active flags.
+    cell_id = jnp.where(active, cell_id, num_cells + 1)
 
     order = jnp.argsort(cell_id)
     sorted_cells = cell_id[order]
-    first = jnp.searchsorted(sorted_cells, jnp.arange(num_cells + 1, dtype=jnp.int32))
-    rank = jnp.arange(n, dtype=jnp.int32) - first[jnp.minimum(sorted_cells, num_cells)]
+    first = jnp.searchsorted(sorted_cells, jnp.arange(num_cells + 2, dtype=jnp.int32))
+    rank = jnp.arange(n, dtype=jnp.int32) - first[jnp.minimum(sorted_cells, num_cells + 1)]
     table = jnp.full((num_cells + 1, cap), n, dtype=jnp.int32)
     table = table.at[sorted_cells, rank].set(order.astype(jnp.int32), mode="drop")
-    per_cell = first[1:] - first[:-1]
+    per_cell = first[1:num_cells + 1] - first[:num_cells]
     cell_error = jnp.where(jnp.any(per_cell > cap), ERROR_CELL_OVERFLOW | ERROR_NEIGHBOUR_OVERFLOW, 0)
 
     offsets = []
@@ -323,10 +362,13 @@ def build(scene, positions, active, spec: NeighbourSpec, diameters=None):
     offsets = jnp.asarray(offsets, jnp.int32)  # (M, 3)
     diam = (scene.diameters if diameters is None else diameters).astype(dtype)
     skin = member_skin(scene, diam, active)
-    positions_pad = jnp.concatenate([positions, jnp.zeros((1, 3), dtype)])
-    diam_pad = jnp.concatenate([diam, jnp.zeros((1,), dtype)])
-    active_pad = jnp.concatenate([active, jnp.zeros((1,), bool)])
-    coordinate_pad = [positions_pad[:, axis] for axis in range(3)]
+    # The padding entry N has NaN coordinates, so its distance test is False without a mask.
+    coordinate_pad = [jnp.concatenate([positions[:, axis], jnp.full((1,), jnp.nan, dtype)]) for axis in range(3)]
+    poly = not scene.monodisperse
+    if poly:
+        diam_pad = jnp.concatenate([diam, jnp.zeros((1,), dtype)])
+    else:  # one cutoff: no gathered diameters
+        cut2_mono = (diam[0] + skin) ** 2
 
     def row(i):
         c = coords[i] + offsets  # (M, 3) neighbour cells
@@ -341,8 +383,12 @@ def build(scene, positions, active, spec: NeighbourSpec, diameters=None):
             delta = coordinate_pad[axis][cand] - positions[i, axis]
             delta = delta - side[axis] * jnp.round(delta * inverse_side[axis])
             r2 = r2 + delta * delta
-        cut = 0.5 * (diam[i] + diam_pad[cand]) + skin
-        mask = active_pad[cand] & (cand != i) & (r2 < cut * cut) & active[i]
+        if poly:
+            cut = 0.5 * (diam[i] + diam_pad[cand]) + skin
+            close = r2 < cut * cut
+        else:
+            close = r2 < cut2_mono
+        mask = close & (cand != i) & active[i]
         return _compact(mask, cand, spec.capacity, n)
 
     # Rows in blocks: bounded memory for large N, vectorised within a block.

@@ -106,7 +106,7 @@ def _build_lists(scene, positions, active, diameters, *, spec):
     return mp._build_batch(scene, positions, active, diameters, spec=spec)
 
 
-def _ensemble_init(scene, positions, active, diameters):
+def _ensemble_init(scene, positions, active, diameters, all_pairs=None):
     """:func:`hsjax.metropolis.ensemble_init` (the same module-level jitted list builder: it
     compiles once per scene statics, capacity and batch size, not once per ensemble)."""
     dtype = scene.float_dtype
@@ -117,7 +117,8 @@ def _ensemble_init(scene, positions, active, diameters):
     else:
         act = jnp.broadcast_to(jnp.asarray(active, bool), (batch, scene.num_spheres))
     diam = jnp.broadcast_to(jnp.asarray(diameters, dtype), (batch, scene.num_spheres))
-    spec = nbr_lib.allocate(scene, np.asarray(pos), np.asarray(act), diameters=np.asarray(diam))
+    spec = nbr_lib.allocate(scene, np.asarray(pos), np.asarray(act), diameters=np.asarray(diam),
+                            all_pairs=all_pairs)
     neighbours, error = _build_lists(scene, pos, act, diam, spec=spec)
     state = PackingState(positions=pos, active=act, neighbours=neighbours, reference_positions=pos,
                          sweep=jnp.zeros((batch,), jnp.int32), error=error)
@@ -125,7 +126,8 @@ def _ensemble_init(scene, positions, active, diameters):
 
 
 def make_ensemble(scene, positions, *, seed=0, active=None, order_key=None, member_keys=None,
-                  diameters=None, masses=None, independent_orders=False, defaults=None) -> Ensemble:
+                  diameters=None, masses=None, independent_orders=False, defaults=None,
+                  all_pairs=None) -> Ensemble:
     """Build an :class:`Ensemble` from (B, N, 3) start positions.
 
     Args:
@@ -136,6 +138,9 @@ def make_ensemble(scene, positions, *, seed=0, active=None, order_key=None, memb
         order_key, member_keys: explicit keys (to rerun one member of an ensemble alone).
         diameters, masses: optional (B, N) per-member values (padded size scans).
         defaults: optional per-member sweep parameters (see :class:`Ensemble`).
+        all_pairs: ``None`` (default: the list-free kernel for sequential scenes of at most
+            :data:`hsjax.neighbours.ALL_PAIRS_MAX_SPHERES` spheres), ``True`` or ``False`` to force
+            it on or off (:func:`hsjax.neighbours.allocate`).
     """
     pos = np.asarray(positions, dtype=np.float64)
     if pos.ndim == 2:
@@ -176,7 +181,7 @@ def make_ensemble(scene, positions, *, seed=0, active=None, order_key=None, memb
         if mkeys.ndim == 0:
             mkeys = mkeys[None]
     d, w = mp.member_arrays(scene, batch, diameters, masses)
-    state, spec = _ensemble_init(scene, pos, active, d)
+    state, spec = _ensemble_init(scene, pos, active, d, all_pairs)
     capacity = mp.checkerboard_capacity(scene, pos) if scene.strategy == "checkerboard" else 0
     ens = Ensemble(scene=scene, state=state, spec=spec, cell_capacity=capacity, order_key=okey,
                    member_keys=mkeys, diameters=d, weights=w, independent_orders=independent_orders)
@@ -205,6 +210,8 @@ def member_max_move(ens: Ensemble) -> np.ndarray:
     """(B,) the largest ``delta`` each member's Verlet skin allows (the scene's ``max_move``,
     scaled like the member's skin when it has its own, smaller, diameters)."""
     scene = ens.scene
+    if ens.spec.capacity == 0:  # all pairs: no list, no skin; the scene's own bound holds
+        return np.full(ens.size, float(scene.max_move))
     diam = np.asarray(ens.diameters, np.float64)
     act = np.asarray(ens.state.active, bool)
     ratio = np.array([nbr_lib.member_skin_numpy(scene, d, a) for d, a in zip(diam, act)]) / scene.neighbour_skin

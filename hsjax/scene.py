@@ -41,6 +41,7 @@ import numpy as np
 __all__ = ["Scene", "SceneError", "STRATEGIES", "DTYPES", "thesis_scene"]
 
 STRATEGIES = ("sequential", "checkerboard")
+NEIGHBOUR_LISTS = ("auto", "verlet", "all_pairs")
 DTYPES = ("float32", "float64")
 SQRT3 = math.sqrt(3.0)
 # Densest packing of equal spheres: no container holds more sphere volume than this fraction.
@@ -87,7 +88,9 @@ class Scene:
 
     Static fields (compile-time switches):
         num_spheres, periodic, has_ceiling, has_gravity, thermal, monodisperse, dtype, strategy,
-        neighbour_skin (Verlet skin [length]), cell_grid (checkerboard cells per axis).
+        neighbour_skin (Verlet skin [length]), cell_grid (checkerboard cells per axis),
+        neighbour_list (``"auto"``, ``"verlet"`` or ``"all_pairs"``: how the sequential kernel
+        finds the spheres a trial may hit; see :func:`hsjax.neighbours.allocate`).
     """
 
     box: jax.Array
@@ -110,6 +113,7 @@ class Scene:
     strategy: str = dataclasses.field(metadata=dict(static=True), default="sequential")
     neighbour_skin: float = dataclasses.field(metadata=dict(static=True), default=0.0)
     cell_grid: Tuple[int, int, int] = dataclasses.field(metadata=dict(static=True), default=(1, 1, 1))
+    neighbour_list: str = dataclasses.field(metadata=dict(static=True), default="auto")
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -132,6 +136,7 @@ class Scene:
         dtype: str = "float32",
         strategy: str = "sequential",
         neighbour_skin: Optional[float] = None,
+        neighbour_list: str = "auto",
     ) -> "Scene":
         """Validate the parameters and build a scene.
 
@@ -156,6 +161,10 @@ class Scene:
             strategy: ``"sequential"`` (the thesis's sphere-by-sphere sweep) or ``"checkerboard"``.
             neighbour_skin: Verlet skin [length], > ``2 sqrt(3) delta (1 + 1e-4)``; default
                 ``2 sqrt(3) delta + 0.3 d_max`` with gravity, ``+ 1.0 d_max`` without (a fluid).
+            neighbour_list: ``"verlet"`` (a Verlet list through a cell list), ``"all_pairs"`` (no
+                list: every trial is tested against every sphere, nothing is ever rebuilt;
+                sequential only) or ``"auto"`` (default: all pairs for sequential scenes of at
+                most :data:`hsjax.neighbours.ALL_PAIRS_MAX_SPHERES` spheres, else Verlet).
 
         Raises:
             SceneError: naming the offending field and its valid range.
@@ -276,6 +285,10 @@ class Scene:
                     _fail("strategy", f"checkerboard needs L{'xyz'[axis]} >= 2 d_max = {2 * d_max:g} on "
                           f"periodic axes, got {box[axis]:g}")
 
+        if neighbour_list not in NEIGHBOUR_LISTS:
+            _fail("neighbour_list", f"must be one of {NEIGHBOUR_LISTS}, got {neighbour_list!r}")
+        if neighbour_list == "all_pairs" and strategy != "sequential":
+            _fail("neighbour_list", f"'all_pairs' exists for strategy 'sequential' only, got strategy {strategy!r}")
         cell_grid = _cell_grid(box, periodic, d_max, has_ceiling, ceiling_h)
 
         insertion_height = min(box[2], ceiling_h) if has_ceiling else box[2]
@@ -305,6 +318,7 @@ class Scene:
             strategy=strategy,
             neighbour_skin=float(skin),
             cell_grid=cell_grid,
+            neighbour_list=neighbour_list,
         )
 
     # ------------------------------------------------------------------ helpers
@@ -348,6 +362,7 @@ class Scene:
             dtype=self.dtype,
             strategy=self.strategy,
             neighbour_skin=self.neighbour_skin,
+            neighbour_list=self.neighbour_list,
         )
         if self.monodisperse:
             out["diameter"] = float(diam[0])
@@ -397,6 +412,7 @@ jax.tree_util.register_dataclass(
         "strategy",
         "neighbour_skin",
         "cell_grid",
+        "neighbour_list",
     ],
 )
 

@@ -10,9 +10,9 @@ from hsjax.scene import Scene, thesis_scene
 from hsjax.state import default_params
 
 
-def _sweep_jaxpr(scene, batch=2):
+def _sweep_jaxpr(scene, batch=2, all_pairs=None):
     pos = np.stack([initial.lattice(scene)] * batch)
-    ens = run.make_ensemble(scene, pos)
+    ens = run.make_ensemble(scene, pos, all_pairs=all_pairs)
     params = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (batch,)), default_params(scene))
     fn = lambda st, p: mp.sequential_sweep(scene, ens.order_key, ens.member_keys, st, p,  # noqa: E731
                                            ens.diameters, ens.weights)
@@ -42,11 +42,19 @@ def test_scene_without_gravity_compiles_no_gravity():
     assert "log" not in without.split()
 
 
-def test_monodisperse_scene_has_no_per_sphere_contact_table():
-    mono = _sweep_jaxpr(thesis_scene(n=64))
-    poly = _sweep_jaxpr(Scene.create(64, (3.0, 3.0, 5.0), diameters=np.r_[np.full(32, 0.3), np.full(32, 0.25)]))
-    # the polydisperse kernel gathers the neighbours' diameters inside the loop
-    assert _count(poly, "gather") > _count(mono, "gather")
+@pytest.mark.parametrize("all_pairs", [False, True], ids=["verlet", "all_pairs"])
+def test_monodisperse_scene_has_no_per_sphere_contact_table(all_pairs):
+    mono = _sweep_jaxpr(thesis_scene(n=64), all_pairs=all_pairs)
+    poly = _sweep_jaxpr(Scene.create(64, (3.0, 3.0, 5.0), diameters=np.r_[np.full(32, 0.3), np.full(32, 0.25)]),
+                        all_pairs=all_pairs)
+    if not all_pairs:
+        # the polydisperse list kernel gathers the neighbours' diameters inside the loop
+        assert _count(poly, "gather") > _count(mono, "gather")
+    else:
+        # the list-free kernel builds a per-slot diameter table only when diameters differ: the
+        # monodisperse one compares with one squared contact distance
+        assert _count(poly, "concatenate") == _count(mono, "concatenate") + 1  # the diameter table
+        assert _count(poly, "mul") > _count(mono, "mul")  # contact = (d_i + d_j) / 2, squared
 
 
 def test_changing_traced_values_does_not_recompile():

@@ -708,7 +708,10 @@ def test_neighbour_overflow_reallocates_with_identical_physics():
     rerun with a larger list, and every member's trajectory equals the ample run's bit for bit."""
     case, ample, _ = cached("extremes")
     opts = dict(case.ensemble)
-    tight = run.make_ensemble(case.scene, case.starts, **opts)
+    # The Verlet list on purpose (N = 8 would get the list-free kernel): its overflow-and-rerun is
+    # what is tested, against the ample run, which ran the list-free kernel (the two kernels are
+    # bit-identical, tests/test_metropolis.py).
+    tight = run.make_ensemble(case.scene, case.starts, all_pairs=False, **opts)
     counts = []
     skin = case.scene.neighbour_skin
     for p in case.starts:
@@ -716,8 +719,8 @@ def test_neighbour_overflow_reallocates_with_identical_physics():
                                        case.scene.periodic)
         r = np.sqrt((dr**2).sum(-1))
         counts.append(int(((r < 1.0 + skin).sum(1) - 1).max()))
-    # 4 < the start's largest count, and one growth step (ceil(1.5 * 4) + 1 = 7 = N - 1) reaches the
-    # ample run's capacity: the rerun reuses the ample run's compiled chunk
+    # 4 < the start's largest count, and one growth step (ceil(1.5 * 4) + 1 = 7 = N - 1) reaches
+    # the allocated capacity
     assert max(counts) > 4 and tight.spec.capacity == 7
     small = tight.spec._replace(capacity=4)
     state, _ = mp.ensemble_init(case.scene, case.starts, opts.get("active"), spec=small,

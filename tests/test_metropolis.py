@@ -29,13 +29,15 @@ SCENES_F64 = {
 }
 
 
+@pytest.mark.parametrize("all_pairs", [False, True], ids=["verlet", "all_pairs"])
 @pytest.mark.parametrize("name", sorted(SCENES_F64))
-def test_kernel_matches_reference_trajectory(name, x64):
+def test_kernel_matches_reference_trajectory(name, all_pairs, x64):
     spec = dict(SCENES_F64[name])
     n, box = spec.pop("n"), spec.pop("box")
     scene = Scene.create(n, box, dtype="float64", **spec)
     pos = initial.random_insertion(scene, 3)
-    ens = run.make_ensemble(scene, pos[None], seed=5)
+    ens = run.make_ensemble(scene, pos[None], seed=5, all_pairs=all_pairs)
+    assert (ens.spec.capacity == 0) == all_pairs
     state = ens.state
     params = _batched_params(scene)
     ref = pos.copy()
@@ -183,3 +185,38 @@ def test_permutation_is_uniform():
     assert chi2 < 49.7  # 99.9 % quantile of chi-square with 23 dof
     big = np.asarray(rng_lib.permutation(jax.random.key(1), 1000))
     assert np.array_equal(np.sort(big), np.arange(1000))
+
+
+@pytest.mark.parametrize("poly", [False, True], ids=["mono", "padded_poly"])
+def test_all_pairs_kernel_equals_verlet_kernel_bit_for_bit(poly):
+    """The list-free kernel and the Verlet-list kernel make the same decisions on the same random
+    numbers: an ensemble (with inactive padding slots when poly) gives identical trajectories."""
+    n, batch = 90, 3
+    if poly:
+        diam = np.r_[0.6, np.full(n - 1, 0.35)]
+        scene = Scene.create(n, (3.0, 3.0, 6.0), diameters=diam, max_move=0.05, temperature=0.3)
+        small = Scene.create(n, (3.0, 3.0, 6.0), 0.35, max_move=0.1)
+        pos = np.stack([initial.random_insertion(small, s) for s in range(batch)])
+        active = np.ones((batch, n), bool)
+        active[1, 60:] = False  # a padded member: inactive slots never move and never collide
+        member_diam = np.broadcast_to(diam, (batch, n)).copy()
+        member_diam[2] = 0.35  # a member with its own (smaller) diameters
+        kwargs = dict(active=active, diameters=member_diam)
+    else:
+        scene = Scene.create(n, (3.0, 3.0, 6.0), 0.4, max_move=0.1)
+        pos = np.stack([initial.random_insertion(scene, s) for s in range(batch)])
+        kwargs = {}
+    runs = {}
+    for all_pairs in (False, True):
+        ens = run.make_ensemble(scene, pos, seed=11, all_pairs=all_pairs, **kwargs)
+        out = run.run_sweeps(ens, 40, chunk=20)
+        runs[all_pairs] = out
+    verlet, dense = runs[False], runs[True]
+    assert np.asarray(verlet.infos["rebuilt"]).any()  # the list path really rebuilt on the way
+    assert not np.asarray(dense.infos["rebuilt"]).any()
+    np.testing.assert_array_equal(np.asarray(dense.ensemble.state.positions),
+                                  np.asarray(verlet.ensemble.state.positions))
+    np.testing.assert_array_equal(np.asarray(dense.infos["accepted"]), np.asarray(verlet.infos["accepted"]))
+    if poly:  # the padding slots stayed where they were
+        np.testing.assert_array_equal(np.asarray(dense.ensemble.state.positions)[1, 60:],
+                                      np.asarray(pos[1, 60:], np.float32))

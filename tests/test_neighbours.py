@@ -132,9 +132,18 @@ def test_too_large_delta_for_a_members_skin_is_an_error_naming_max_move():
     scene = Scene.create(50, (3.0, 3.0, 5.0), diameters=np.r_[0.75, np.full(49, 0.3)], max_move=0.125)
     small = Scene.create(50, (3.0, 3.0, 5.0), 0.3, max_move=0.05)
     pos = initial.random_insertion(small, 4)
+    # The guard belongs to the Verlet list (N = 50 would otherwise get the list-free kernel).
     with pytest.raises(ValueError, match="defaults.max_move: member 0"):
-        run.make_ensemble(scene, pos, diameters=np.full(50, 0.3), defaults=dict(max_move=0.1))
-    ens = run.make_ensemble(scene, pos, diameters=np.full(50, 0.3))
+        run.make_ensemble(scene, pos, diameters=np.full(50, 0.3), defaults=dict(max_move=0.1), all_pairs=False)
+    ens = run.make_ensemble(scene, pos, diameters=np.full(50, 0.3), all_pairs=False)
     np.testing.assert_allclose(run.member_max_move(ens), [0.05], rtol=1e-6)  # float32 diameters
     with pytest.raises(ValueError, match="^max_move: a sweep table"):
         run.run_sweeps(ens, 5, chunk=5, table_fn=lambda first, length: run.member_table(ens, length, max_move=0.1))
+    # Without a list there is no skin to outrun: the same delta is allowed and stays overlap-free.
+    dense = run.make_ensemble(scene, pos, diameters=np.full(50, 0.3), all_pairs=True)
+    np.testing.assert_allclose(run.member_max_move(dense), [0.125])
+    out = run.run_sweeps(dense, 20, chunk=20,
+                         table_fn=lambda first, length: run.member_table(dense, length, max_move=0.1))
+    final = np.asarray(out.ensemble.state.positions[0], np.float64)
+    gaps = np.linalg.norm(final[:, None] - final[None], axis=-1)[np.triu_indices(50, 1)]
+    assert gaps.min() >= 0.3 * (1 - 1e-6)

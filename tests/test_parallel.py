@@ -29,6 +29,7 @@ box = [1.5, 1.5, 3.0]
 diameter = 0.3
 seed = 3
 strategy = "{strategy}"
+neighbour_list = "verlet"  # N = 32 would get the list-free kernel; the lists' sharding is checked
 [init]
 method = "random"
 [[protocol]]

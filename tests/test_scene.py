@@ -152,3 +152,25 @@ def test_valid_scene_file_round_trip():
     assert spec.seed == 3 and spec.scene.thermal
     assert [p.kind for p in spec.protocols] == ["pour", "sample"]
     assert spec.protocols[1].options == dict(sweeps=50, equilibrate=0, every=10)
+
+
+def test_neighbour_list_choice_is_validated_and_picks_the_kernel():
+    from hsjax import initial, neighbours
+
+    with pytest.raises(SceneError, match="^neighbour_list: must be one of"):
+        Scene.create(10, (3.0, 3.0, 5.0), 0.3, neighbour_list="cells")
+    with pytest.raises(SceneError, match="^neighbour_list: 'all_pairs' exists for strategy 'sequential' only"):
+        Scene.create(10, (3.0, 3.0, 5.0), 0.3, neighbour_list="all_pairs", strategy="checkerboard")
+    small = Scene.create(64, (3.0, 3.0, 5.0), 0.3)
+    pos = initial.random_insertion(small, 0)
+    assert neighbours.allocate(small, pos).capacity == 0  # auto: N <= ALL_PAIRS_MAX_SPHERES
+    assert neighbours.allocate(small.replace(neighbour_list="verlet"), pos).capacity > 0
+    assert neighbours.allocate(small.replace(strategy="checkerboard"), pos).capacity > 0
+    large = Scene.create(neighbours.ALL_PAIRS_MAX_SPHERES + 1, (3.0, 3.0, 5.0), 0.3)
+    big_pos = initial.random_insertion(large, 0)
+    assert neighbours.allocate(large, big_pos).capacity > 0
+    assert neighbours.allocate(large.replace(neighbour_list="all_pairs"), big_pos).capacity == 0
+    spec = parse_config(dict(n=64, box=[3.0, 3.0, 5.0], diameter=0.3, neighbour_list="verlet"))
+    assert spec.scene.neighbour_list == "verlet"
+    with pytest.raises(ConfigError, match="^neighbour_list: expected a string"):
+        parse_config(dict(n=64, box=[3.0, 3.0, 5.0], diameter=0.3, neighbour_list=1))
