@@ -284,29 +284,62 @@ def _group_shape(n):
     return (int(math.ceil(n / groups)), groups)
 
 
-def build_brute_force(scene, positions, active, capacity: int, diameters=None):
-    """O(N^2) reference build. Returns ``(neighbours (N, K) int32, error int32)``."""
+def _prefix_sizes(n: int):
+    """Static row/column counts the brute-force build may restrict itself to: 128, 256, ... < N, N."""
+    sizes, size = [], 128
+    while size < n:
+        sizes.append(size)
+        size *= 2
+    return sizes + [n]
+
+
+def _brute_force_prefix(scene, positions, active, diam, skin, capacity: int, size: int):
+    """All pairs among the first ``size`` slots; rows past them get no neighbours."""
     n = scene.num_spheres
     side, inverse_side = space.periodic_sides(scene.box, scene.periodic, positions.dtype)
-    diam = (scene.diameters if diameters is None else diameters).astype(positions.dtype)
-    skin = member_skin(scene, diam, active)
+    pos, act, d = positions[:size], active[:size], diam[:size]
 
     def row(i):
-        r2 = jnp.zeros((n,), positions.dtype)
+        r2 = jnp.zeros((size,), positions.dtype)
         for axis in range(3):  # one axis at a time (see build)
-            delta = positions[:, axis] - positions[i, axis]
+            delta = pos[:, axis] - pos[i, axis]
             delta = delta - side[axis] * jnp.round(delta * inverse_side[axis])
             r2 = r2 + delta * delta
-        cut = _pair_cutoff(scene, diam[i], diam, skin)
-        mask = (r2 < cut * cut) & active & active[i] & (jnp.arange(n) != i)
-        groups = _group_shape(n)
-        pad = groups[0] * groups[1] - n
+        cut = _pair_cutoff(scene, d[i], d, skin)
+        mask = (r2 < cut * cut) & act & act[i] & (jnp.arange(size) != i)
+        groups = _group_shape(size)
+        pad = groups[0] * groups[1] - size
         mask = jnp.concatenate([mask, jnp.zeros((pad,), bool)]).reshape(groups)
         ids = jnp.arange(groups[0] * groups[1], dtype=jnp.int32).reshape(groups)
         return _compact(mask, ids, capacity, n)
 
-    neighbours, counts = jax.lax.map(row, jnp.arange(n, dtype=jnp.int32), batch_size=min(n, 512))
-    error = jnp.where(jnp.any(counts > capacity), ERROR_NEIGHBOUR_OVERFLOW, 0).astype(jnp.int32)
+    neighbours, counts = jax.lax.map(row, jnp.arange(size, dtype=jnp.int32), batch_size=min(size, 512))
+    if size < n:
+        neighbours = jnp.concatenate([neighbours, jnp.full((n - size, capacity), n, jnp.int32)])
+    return neighbours, jnp.max(counts)
+
+
+def build_brute_force(scene, positions, active, capacity: int, diameters=None):
+    """O(N^2) build. Returns ``(neighbours (N, K) int32, error int32)``.
+
+    Padded members (size scans: a member's real spheres are a prefix of the N slots, the rest
+    inactive) pay only for their prefix: the pairs among the first 128, 256, 512... slots that
+    hold every active sphere (a ``lax.switch`` over those static sizes), so a member of 64
+    spheres padded to 1000 slots tests 128^2 pairs, not 1000^2.
+    """
+    n = scene.num_spheres
+    diam = (scene.diameters if diameters is None else diameters).astype(positions.dtype)
+    skin = member_skin(scene, diam, active)
+    sizes = _prefix_sizes(n)
+    branches = [lambda p, a, d, size=size: _brute_force_prefix(scene, p, a, d, skin, capacity, size)
+                for size in sizes]
+    if len(branches) == 1:
+        neighbours, largest = branches[0](positions, active, diam)
+    else:
+        last = jnp.max(jnp.where(active, jnp.arange(1, n + 1, dtype=jnp.int32), 0))  # slots in use
+        branch = jnp.searchsorted(jnp.asarray(sizes, jnp.int32), last, side="left")
+        neighbours, largest = jax.lax.switch(branch, branches, positions, active, diam)
+    error = jnp.where(largest > capacity, ERROR_NEIGHBOUR_OVERFLOW, 0).astype(jnp.int32)
     return neighbours, error
 
 

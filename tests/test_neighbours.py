@@ -147,3 +147,26 @@ def test_too_large_delta_for_a_members_skin_is_an_error_naming_max_move():
     final = np.asarray(out.ensemble.state.positions[0], np.float64)
     gaps = np.linalg.norm(final[:, None] - final[None], axis=-1)[np.triu_indices(50, 1)]
     assert gaps.min() >= 0.3 * (1 - 1e-6)
+
+
+@pytest.mark.parametrize("used", [60, 128, 129, 300, 600])
+def test_brute_force_build_of_a_padded_member_pays_only_its_prefix_and_is_exact(used):
+    """A padded member's real spheres are a prefix of the slots; the brute-force build switches to
+    the smallest static prefix (128, 256, 512, N) holding them. Every prefix, including the
+    boundaries 128 / 129, gives the exact pair sets; a scattered mask uses the full build."""
+    n = 600
+    scene = Scene.create(n, (3.0, 3.0, 5.0), 0.3, max_move=0.05)
+    pos = initial.random_insertion(scene, 5)
+    active = np.arange(n) < used
+    table, error = jax.jit(lambda p, a: neighbours.build_brute_force(scene, p, a, 40))(
+        jnp.asarray(pos, jnp.float32), jnp.asarray(active))
+    assert int(error) == 0
+    assert _as_sets(table, n) == _exact_sets(scene, pos, active)
+    assert np.all(np.asarray(table)[used:] == n)  # padding rows list nothing
+    scattered = np.zeros(n, bool)
+    scattered[np.random.default_rng(used).choice(n, size=min(used, 100), replace=False)] = True
+    table, _ = neighbours.build_brute_force(scene, jnp.asarray(pos, jnp.float32), jnp.asarray(scattered), 40)
+    assert _as_sets(table, n) == _exact_sets(scene, pos, scattered)
+    # an overflow is still flagged from inside the switched branch
+    _, error = neighbours.build_brute_force(scene, jnp.asarray(pos, jnp.float32), jnp.asarray(active), 1)
+    assert int(error) & ERROR_NEIGHBOUR_OVERFLOW
