@@ -72,7 +72,6 @@ import numpy as np
 
 from hsjax import initial, run
 from hsjax import metropolis as mp
-from hsjax import neighbours as nbr_lib
 from hsjax import rng as rng_lib
 from hsjax import space
 from hsjax.scene import Scene, thesis_scene
@@ -112,58 +111,6 @@ QUICK = [
     ("fluid", 1024, 1, "checkerboard", "float32"),
     ("settled", 1000, 1, "sequential", "float64"),
 ]
-
-
-# ----------------------------------------------------------------------------- host allocation
-def _kdtree_host_counts(pos, act, diam, box, periodic, skin, grid, side):
-    """Drop-in for ``hsjax.neighbours._host_counts`` with the same result, in O(N log N).
-
-    The library's version compares all pairs (O(N^2) per member: about a minute for N = 64 000
-    on this machine); it only sizes the static capacities on the host, outside every timed call.
-    Same definition: j is counted for i when the minimum-image distance is strictly below
-    ``(d_i + d_j) / 2 + skin``.
-    """
-    from scipy.spatial import cKDTree
-
-    n = pos.shape[0]
-    idx = np.nonzero(act)[0]
-    p = pos[idx].astype(np.float64)
-    size = np.empty(3)
-    for axis in range(3):
-        if periodic[axis]:
-            p[:, axis] -= box[axis] * np.floor(p[:, axis] / box[axis])
-            p[:, axis] = np.where(p[:, axis] >= box[axis], 0.0, p[:, axis])
-            size[axis] = box[axis]
-        else:  # a box far larger than the extent: no wrap-around on this axis
-            p[:, axis] -= p[:, axis].min()
-            size[axis] = 10.0 * (p[:, axis].max() + 1.0 + 4.0 * (diam.max() + skin))
-    reach = float(diam[idx].max()) + skin
-    pairs = cKDTree(p, boxsize=size).query_pairs(reach * (1 + 1e-9), output_type="ndarray")
-    counts = np.zeros(n, dtype=np.int64)
-    if len(pairs):
-        i, j = idx[pairs[:, 0]], idx[pairs[:, 1]]
-        dr = space.minimum_image_numpy(pos[i] - pos[j], box, periodic)
-        cut = 0.5 * (diam[i] + diam[j]) + skin
-        close = np.sum(dr * dr, axis=-1) < cut * cut
-        counts += np.bincount(i[close], minlength=n) + np.bincount(j[close], minlength=n)
-    cells = nbr_lib._cell_coords_numpy(pos[idx], box, periodic, grid, side)
-    flat = (cells[:, 0] * grid[1] + cells[:, 1]) * grid[2] + cells[:, 2]
-    return counts, np.bincount(flat, minlength=grid[0] * grid[1] * grid[2])
-
-
-_LIBRARY_HOST_COUNTS = nbr_lib._host_counts
-
-
-def use_fast_allocation(check_scene, check_positions):
-    """Swap in the KD-tree counter after checking it agrees with the library's on one bed."""
-    grid, side = nbr_lib._grid_for(check_scene)
-    args = (np.asarray(check_positions, np.float64), np.ones(check_scene.num_spheres, bool),
-            np.asarray(check_scene.diameters, np.float64), np.asarray(check_scene.box, np.float64),
-            check_scene.periodic, check_scene.neighbour_skin, grid, side)
-    ref, ours = _LIBRARY_HOST_COUNTS(*args), _kdtree_host_counts(*args)
-    if not (np.array_equal(ref[0], ours[0]) and np.array_equal(ref[1], ours[1])):
-        raise RuntimeError("the KD-tree neighbour counter disagrees with hsjax.neighbours._host_counts")
-    nbr_lib._host_counts = _kdtree_host_counts
 
 
 # ----------------------------------------------------------------------------- scenes and starts
@@ -477,8 +424,6 @@ def main(argv=None):
 
     os.makedirs(RESULTS, exist_ok=True)
     log = lambda msg: print(msg, flush=True)  # noqa: E731
-    thesis = thesis_scene()
-    use_fast_allocation(thesis, np.load(THESIS_BED))
     starts = {}
     rows = []
     print(title_row(), flush=True)

@@ -23,11 +23,11 @@ sweep flags :data:`~hsjax.state.ERROR_MAX_MOVE` otherwise, and the driver raises
 
 All pairs. A spec with ``capacity == 0`` stores no list at all: the sequential kernel then tests
 each trial against every slot (a dense, gather-free vector operation) and nothing is ever
-rebuilt, so no skin constrains ``delta``. For small systems this is the faster design: at N = 64
-an ensemble of 8 runs 3x faster per trial than through a list, and a hot or falling small system
-(which rebuilds its list before nearly every sweep) pays no builds at all
-(``experiments/bench_all_pairs.py``). :func:`allocate` picks it for sequential scenes with at most
-:data:`ALL_PAIRS_MAX_SPHERES` spheres unless told otherwise.
+rebuilt, so no skin constrains ``delta``. For small systems it is often the faster design: a hot
+small system (which rebuilds its list before nearly every sweep) pays no builds at all, and an
+ensemble of 8 settled beds of 64 spheres runs 1.5x faster per trial than through lists
+(``experiments/bench_all_pairs.py``). :func:`allocate` picks it by :func:`auto_all_pairs` unless
+the scene's ``neighbour_list`` says otherwise.
 
 The cell list clips the cell index on non-periodic axes, so the end cells are open-ended: a pair
 closer than one cell side always lies in the same or adjacent cells, wherever the spheres are.
@@ -47,6 +47,7 @@ from .state import ERROR_CELL_OVERFLOW, ERROR_NEIGHBOUR_OVERFLOW
 
 __all__ = [
     "ALL_PAIRS_MAX_SPHERES",
+    "auto_all_pairs",
     "NeighbourSpec",
     "allocate",
     "build",
@@ -59,11 +60,27 @@ __all__ = [
 
 
 ALL_PAIRS_MAX_SPHERES = 128
-"""Largest N for which :func:`allocate` chooses the list-free all-pairs kernel by default.
+"""Largest N for which :func:`allocate` may choose the list-free all-pairs kernel by default
+(:func:`auto_all_pairs`). Past it a settled bed runs 2-5x slower without a list
+(``experiments/bench_all_pairs.py``: N = 216 and 343 at B = 8)."""
 
-Measured on the 2-core CPU (``experiments/bench_all_pairs.py``): all pairs beats the Verlet list
-per trial up to about N = 125 for ensembles (3-5x at N = 64, B >= 8), and falls behind it by
-N = 216 where the dense test of every slot outgrows the gathered list."""
+
+def auto_all_pairs(scene, batch: int) -> bool:
+    """The ``neighbour_list = "auto"`` choice: True for the list-free kernel.
+
+    From ``experiments/bench_all_pairs.py`` (2-core CPU, ``experiments/results/all_pairs.csv``),
+    for sequential scenes of at most :data:`ALL_PAIRS_MAX_SPHERES` spheres:
+
+    * a mobile system (thermal, or without gravity: hot gases and fluids rebuild their list
+      before nearly every sweep) runs 1.7-13x faster per trial with all pairs, at every B;
+    * a settled athermal bed runs 1.3-1.5x faster with all pairs for B >= 8 while N B <= 4096, and
+      1.5-2x slower at B = 1 (where the per-sweep cost dominates and the list gathers only K).
+    """
+    if scene.strategy != "sequential" or scene.num_spheres > ALL_PAIRS_MAX_SPHERES:
+        return False
+    if scene.thermal or not scene.has_gravity:
+        return True
+    return batch >= 8 and scene.num_spheres * batch <= 4096
 
 
 class NeighbourSpec(NamedTuple):
@@ -145,7 +162,7 @@ def allocate(scene, positions, active=None, *, margin: float = 1.3, minimum_dens
         active: optional (N,) or (B, N) bool.
         all_pairs: ``True`` for no list (``capacity = 0``, sequential strategy only), ``False``
             for a Verlet list, ``None`` (default) for the scene's ``neighbour_list`` (``"auto"``:
-            all pairs when ``N <=`` :data:`ALL_PAIRS_MAX_SPHERES` and the strategy is sequential).
+            :func:`auto_all_pairs` of the scene and the batch size).
     """
     if all_pairs not in (None, True, False):
         raise ValueError(f"all_pairs: expected None, True or False, got {all_pairs!r}")
@@ -155,7 +172,8 @@ def allocate(scene, positions, active=None, *, margin: float = 1.3, minimum_dens
     if all_pairs is None:
         choice = getattr(scene, "neighbour_list", "auto")
         if choice == "auto":
-            all_pairs = scene.strategy == "sequential" and scene.num_spheres <= ALL_PAIRS_MAX_SPHERES
+            batch = 1 if np.ndim(positions) == 2 else int(np.shape(positions)[0])
+            all_pairs = auto_all_pairs(scene, batch)
         else:
             all_pairs = choice == "all_pairs"
     if all_pairs:
@@ -210,7 +228,47 @@ def grow(spec: NeighbourSpec, error: int, n: int, factor: float = 1.5) -> Neighb
 
 
 def _host_counts(pos, act, diam, box, periodic, skin, grid, side):
-    """Exact neighbour and cell counts with NumPy (host; used only to size capacities)."""
+    """Exact neighbour and cell counts on the host (used only to size capacities).
+
+    A k-d tree (``scipy.spatial.cKDTree``, periodic on the periodic axes) finds the pairs within
+    the largest cutoff, which are then tested against their own cutoff: O(N log N), where the
+    all-pairs count it replaces was O(N^2) (minutes at N = 64 000). Non-periodic axes get a
+    period longer than the spread of the coordinates plus the cutoff, so nothing wraps on them.
+    """
+    from scipy.spatial import cKDTree
+
+    n = pos.shape[0]
+    counts = np.zeros(n, dtype=np.int64)
+    idx = np.nonzero(act)[0]
+    if idx.size:
+        sub = space.wrap_numpy(pos[idx], box, periodic) if any(periodic) else pos[idx].copy()
+        d_sub = diam[idx]
+        reach = float(d_sub.max()) + skin
+        period = np.empty(3)
+        for axis in range(3):
+            if periodic[axis]:
+                period[axis] = box[axis]
+            else:
+                low = sub[:, axis].min()
+                sub[:, axis] -= low
+                period[axis] = sub[:, axis].max() + 2.0 * reach + 1.0
+        # wrap_numpy may return exactly L for a coordinate a rounding below it; the tree needs [0, L).
+        sub = np.where(sub >= period, sub - period, sub)
+        pairs = cKDTree(sub, boxsize=period).query_pairs(reach * (1 + 1e-9), output_type="ndarray")
+        if len(pairs):
+            dr = space.minimum_image_numpy(sub[pairs[:, 0]] - sub[pairs[:, 1]], period, (True, True, True))
+            r2 = np.sum(dr * dr, axis=1)
+            cut = 0.5 * (d_sub[pairs[:, 0]] + d_sub[pairs[:, 1]]) + skin
+            close = pairs[r2 < cut * cut]
+            counts[idx] = np.bincount(close.ravel(), minlength=idx.size)
+    cells = _cell_coords_numpy(pos[idx], box, periodic, grid, side)
+    flat = (cells[:, 0] * grid[1] + cells[:, 1]) * grid[2] + cells[:, 2]
+    cell_counts = np.bincount(flat, minlength=grid[0] * grid[1] * grid[2])
+    return counts, cell_counts
+
+
+def _host_counts_all_pairs(pos, act, diam, box, periodic, skin):
+    """O(N^2) reference for :func:`_host_counts`'s neighbour counts (tests)."""
     n = pos.shape[0]
     counts = np.zeros(n, dtype=np.int64)
     idx = np.nonzero(act)[0]
@@ -222,10 +280,7 @@ def _host_counts(pos, act, diam, box, periodic, skin, grid, side):
         close = r2 < cut * cut
         close[np.arange(len(rows)), start + np.arange(len(rows))] = False
         counts[rows] = close.sum(axis=1)
-    cells = _cell_coords_numpy(pos[idx], box, periodic, grid, side)
-    flat = (cells[:, 0] * grid[1] + cells[:, 1]) * grid[2] + cells[:, 2]
-    cell_counts = np.bincount(flat, minlength=grid[0] * grid[1] * grid[2])
-    return counts, cell_counts
+    return counts
 
 
 def _cell_coords_numpy(pos, box, periodic, grid, side):

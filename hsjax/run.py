@@ -138,9 +138,9 @@ def make_ensemble(scene, positions, *, seed=0, active=None, order_key=None, memb
         order_key, member_keys: explicit keys (to rerun one member of an ensemble alone).
         diameters, masses: optional (B, N) per-member values (padded size scans).
         defaults: optional per-member sweep parameters (see :class:`Ensemble`).
-        all_pairs: ``None`` (default: the list-free kernel for sequential scenes of at most
-            :data:`hsjax.neighbours.ALL_PAIRS_MAX_SPHERES` spheres), ``True`` or ``False`` to force
-            it on or off (:func:`hsjax.neighbours.allocate`).
+        all_pairs: ``None`` (default: the scene's ``neighbour_list``; ``"auto"`` follows
+            :func:`hsjax.neighbours.auto_all_pairs`), ``True`` or ``False`` to force the
+            list-free kernel on or off (:func:`hsjax.neighbours.allocate`).
     """
     pos = np.asarray(positions, dtype=np.float64)
     if pos.ndim == 2:

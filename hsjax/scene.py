@@ -163,8 +163,8 @@ class Scene:
                 ``2 sqrt(3) delta + 0.3 d_max`` with gravity, ``+ 1.0 d_max`` without (a fluid).
             neighbour_list: ``"verlet"`` (a Verlet list through a cell list), ``"all_pairs"`` (no
                 list: every trial is tested against every sphere, nothing is ever rebuilt;
-                sequential only) or ``"auto"`` (default: all pairs for sequential scenes of at
-                most :data:`hsjax.neighbours.ALL_PAIRS_MAX_SPHERES` spheres, else Verlet).
+                sequential only) or ``"auto"`` (default: all pairs for small sequential scenes
+                that are mobile or batched, :func:`hsjax.neighbours.auto_all_pairs`).
 
         Raises:
             SceneError: naming the offending field and its valid range.

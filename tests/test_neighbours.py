@@ -170,3 +170,28 @@ def test_brute_force_build_of_a_padded_member_pays_only_its_prefix_and_is_exact(
     # an overflow is still flagged from inside the switched branch
     _, error = neighbours.build_brute_force(scene, jnp.asarray(pos, jnp.float32), jnp.asarray(active), 1)
     assert int(error) & ERROR_NEIGHBOUR_OVERFLOW
+
+
+@pytest.mark.parametrize("geometry", ["slab_poly", "bulk", "walls"])
+def test_host_neighbour_counts_by_kd_tree_equal_all_pairs(geometry):
+    """allocate sizes K from host counts; the k-d tree count equals the O(N^2) count exactly."""
+    n = 700
+    rng = np.random.default_rng(3)
+    if geometry == "slab_poly":
+        diam = np.where(np.arange(n) % 4 == 0, 0.45, 0.3)
+        scene = Scene.create(n, (3.0, 3.0, 8.0), diameters=diam, max_move=0.05)
+    elif geometry == "bulk":
+        scene = Scene.create(n, (4.0, 4.0, 4.0), 0.3, periodic=(True, True, True), gravity=False, max_move=0.05)
+    else:
+        scene = Scene.create(n, (3.0, 3.0, 6.0), 0.3, periodic=(False, True, False), max_move=0.05)
+    pos = initial.random_insertion(scene, 2)
+    pos[::50] += rng.normal(0.0, 5.0, (len(pos[::50]), 3)) * np.asarray(scene.periodic)  # outside the cell
+    active = rng.random(n) > 0.1
+    diam = np.asarray(scene.diameters, np.float64)
+    box = np.asarray(scene.box, np.float64)
+    grid, side = neighbours._grid_for(scene)
+    skin = scene.neighbour_skin
+    fast, _ = neighbours._host_counts(pos, active, diam, box, scene.periodic, skin, grid, side)
+    slow = neighbours._host_counts_all_pairs(pos, active, diam, box, scene.periodic, skin)
+    assert fast.max() > 10
+    np.testing.assert_array_equal(fast, slow)

@@ -161,12 +161,16 @@ def test_neighbour_list_choice_is_validated_and_picks_the_kernel():
         Scene.create(10, (3.0, 3.0, 5.0), 0.3, neighbour_list="cells")
     with pytest.raises(SceneError, match="^neighbour_list: 'all_pairs' exists for strategy 'sequential' only"):
         Scene.create(10, (3.0, 3.0, 5.0), 0.3, neighbour_list="all_pairs", strategy="checkerboard")
-    small = Scene.create(64, (3.0, 3.0, 5.0), 0.3)
+    small = Scene.create(64, (3.0, 3.0, 5.0), 0.3, temperature=1.0)
     pos = initial.random_insertion(small, 0)
-    assert neighbours.allocate(small, pos).capacity == 0  # auto: N <= ALL_PAIRS_MAX_SPHERES
+    assert neighbours.allocate(small, pos).capacity == 0  # auto: small and thermal
     assert neighbours.allocate(small.replace(neighbour_list="verlet"), pos).capacity > 0
     assert neighbours.allocate(small.replace(strategy="checkerboard"), pos).capacity > 0
-    large = Scene.create(neighbours.ALL_PAIRS_MAX_SPHERES + 1, (3.0, 3.0, 5.0), 0.3)
+    cold = small.replace(temperature=0.0)  # a settled athermal bed: the list, unless batched
+    assert neighbours.allocate(cold, pos).capacity > 0
+    assert neighbours.allocate(cold, np.stack([pos] * 8)).capacity == 0
+    assert neighbours.allocate(cold, np.stack([pos] * 128)).capacity > 0  # N B > 4096
+    large = Scene.create(neighbours.ALL_PAIRS_MAX_SPHERES + 1, (3.0, 3.0, 5.0), 0.3, temperature=1.0)
     big_pos = initial.random_insertion(large, 0)
     assert neighbours.allocate(large, big_pos).capacity > 0
     assert neighbours.allocate(large.replace(neighbour_list="all_pairs"), big_pos).capacity == 0
