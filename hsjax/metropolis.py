@@ -228,11 +228,10 @@ def _sequential_core(scene, order, displacement, log_u, positions, active, neigh
     # Per-sphere tables stay in sphere order and are read with dynamic_slice inside the loop
     # (contiguous rows: cheap); a row gather by `order` outside the loop costs more than the sweep.
     nbr_t = jnp.transpose(neighbours, (1, 2, 0))  # (N, K, B)
-    # Flat gather indices of the neighbours' coordinates, (N, K * 3, B), computed once per sweep.
-    gather_index = ((3 * nbr_t[:, :, None, :] + axis3[None, None, :, None]) * batch
-                    + member[None, None, None, :]).reshape(n, -1, batch)
-    tables = dict(nbr_index=gather_index,
-                  act=jnp.transpose(active) & ~params.frozen[None, :])  # (N, B)
+    # The step turns a row of K neighbour ids into the 3 K flat coordinate indices itself: a
+    # precomputed (N, 3 K, B) index table cost a pass over 3x the memory every sweep and, at
+    # N = 64 000, cache misses on a 36 MB table read in random order.
+    tables = dict(nbr=nbr_t, act=jnp.transpose(active) & ~params.frozen[None, :])  # (N, B)
     xs = dict(i=order, du=jnp.transpose(displacement, (1, 2, 0)))  # du indexed by step
     if scene.thermal and scene.has_gravity:
         xs["threshold"] = -params.temperature[None, :] * jnp.transpose(log_u)  # (N, B) >= 0
@@ -240,15 +239,13 @@ def _sequential_core(scene, order, displacement, log_u, positions, active, neigh
     if poly:
         diam_flat = jnp.concatenate([jnp.transpose(diameters), jnp.zeros((1, batch), dtype)]).reshape(-1)
         tables["d_i"] = jnp.transpose(diameters)
-        tables["nbr_flat"] = nbr_t * batch + member[None, None, :]
     if scene.has_gravity:
         tables["w_i"] = jnp.transpose(weights) * params.gravity_strength[None, :]
     all_pairs = num_neighbours == 0
     if all_pairs:
         # Capacity 0 means "no list: test every slot" (see overlaps_all_pairs). Tables over the
         # N slots plus the NaN padding row, batch-minor like ``flat``.
-        del tables["nbr_index"]
-        tables.pop("nbr_flat", None)
+        del tables["nbr"]
         present = jnp.concatenate([jnp.transpose(active), jnp.zeros((1, batch), bool)])  # (N + 1, B)
         diam_all = jnp.concatenate([jnp.transpose(diameters), jnp.zeros((1, batch), dtype)])
         slot_ids = jnp.arange(n + 1, dtype=jnp.int32)
@@ -308,13 +305,17 @@ def _sequential_core(scene, order, displacement, log_u, positions, active, neigh
             flat_1d = flat.reshape(-1)
             for lo_k in range(0, num_neighbours, GATHER_BLOCK):
                 hi_k = min(num_neighbours, lo_k + GATHER_BLOCK)
-                others = flat_1d[x["nbr_index"][3 * lo_k : 3 * hi_k]].reshape((hi_k - lo_k, 3) + tail)
+                ids = x["nbr"][lo_k:hi_k]  # (k,) + tail
+                index = 3 * ids[:, None] + axis3.reshape((1, 3) + (1,) * len(tail))
+                if batch > 1:
+                    index = index * batch + member
+                others = flat_1d[index]  # (k, 3) + tail
                 dr = others - trial[None]
                 if any_periodic:
                     dr = space.minimum_image_kernel(dr, side[None], inverse_side[None])
                 r2 = jnp.sum(dr * dr, axis=1)  # (k, B)
                 if poly:
-                    d_j = diam_flat[x["nbr_flat"][lo_k:hi_k]]
+                    d_j = diam_flat[ids * batch + member if batch > 1 else ids]
                     contact = 0.5 * (x["d_i"][None] + d_j)
                     overlap |= jnp.any(r2 < contact * contact, axis=0)
                 else:
