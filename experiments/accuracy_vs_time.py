@@ -8,15 +8,17 @@ baseline value), every setting run as one ensemble of R independent replicas:
    d = 0.3 on a 3 x 3 floor; ``--reduced``: N = 120 on a 1.2 x 1.2 floor, same d and insertion
    height) against a reference pour (many replicas, tight plateau tolerance, delta = d/6).
    Knobs: delta, plateau tolerance, a fixed pass count instead of the criterion, strategy,
-   dtype, neighbour skin, replicas.
+   dtype, neighbour skin (which forces the Verlet list), the list-free kernel, replicas.
 2. **anneal**: bulk packing fraction (1 d margins: a thin bed) of the thesis's anneal system
    (N = 64, d = 0.75, 3 x 3 floor, thermal) after the thesis's staged schedule scaled to S sweeps,
-   against the same schedule much longer with more replicas. Knobs: S, delta, replicas.
+   against the same schedule much longer with more replicas. Knobs: S, delta, the Verlet list
+   instead of the default list-free kernel, replicas.
 3. **bulk Z**: Z = beta P / rho = 1 + 4 eta g(d+) at eta = 0.4, fully periodic, no gravity
    (N = 108 in ``--reduced``, 512 in the full form), from a pair-distance histogram every 5 sweeps
    (quadratic extrapolation over [d, 1.08 d], the estimator of ``tests/test_physics.py``), against
    the Hansen-Goos equation of state (validation.md 1.2: Z_HG = 6.94503, accurate to ~1e-4).
-   Knobs: production sweeps, delta, strategy, dtype, replicas.
+   Knobs: production sweeps, delta, strategy, dtype, the Verlet list (default: no list),
+   replicas.
 
 Errors. For a setting with R replicas the estimate is the replica mean (pour, anneal) or the
 delete-one-replica jackknife (Z), ``se`` its standard error from the spread over replicas (the
@@ -137,6 +139,7 @@ class PourKnobs:
     dtype: str = "float32"
     skin: float = 0.0             # [d] extra over the minimum 2 sqrt(3) delta; 0 = library default
     replicas: int = 4
+    neighbour_list: str = "auto"  # "verlet" / "all_pairs" force the kernel (hsjax.neighbours)
 
     def label(self, base):
         diff = [f"{f.name}={getattr(self, f.name):g}" if isinstance(getattr(self, f.name), float)
@@ -153,16 +156,21 @@ def run_pour(k: PourKnobs, reduced, seed):
     spec = pour_scene_spec(reduced)
     d = 0.3
     extra = {} if k.skin == 0.0 else dict(neighbour_skin=2 * math.sqrt(3) * k.delta * d + k.skin * d)
+    # A skin only matters to the Verlet list: a skin setting forces it (the auto choice may be the
+    # list-free kernel for this small scene).
+    kernel = "verlet" if k.skin != 0.0 and k.neighbour_list == "auto" else k.neighbour_list
+    if k.strategy != "sequential":
+        kernel = "auto"
     with precision(k.dtype):
         scene = thesis_scene(**spec, max_move=k.delta * d, dtype=k.dtype, strategy=k.strategy,
-                             **extra)
+                             neighbour_list=kernel, **extra)
         starts = np.stack([initial.random_insertion(scene, seed + r) for r in range(k.replicas)])
         ens = run.make_ensemble(scene, starts, seed=seed)
         if k.strategy == "checkerboard":
             ens = dataclasses.replace(ens, cell_capacity=max(ens.cell_capacity, CELL_CAPACITY))
         chunk = min(k.window, k.max_sweeps) if k.criterion == "plateau" else min(500, k.max_sweeps)
         opts = dict(criterion=k.criterion, window=k.window, tolerance=k.tolerance, chunk=chunk)
-        key = ("pour", reduced, k.strategy, k.dtype, k.skin, k.replicas, chunk, k.criterion)
+        key = ("pour", reduced, k.strategy, k.dtype, k.skin, k.replicas, chunk, k.criterion, kernel)
         res, wall, warm = timed(key, lambda: protocols.pour(ens, max_sweeps=chunk, **opts).run.ensemble.state,
                                 lambda: protocols.pour(ens, max_sweeps=k.max_sweeps, **opts))
         phi = protocols.member_packing_fractions(res.run.ensemble)
@@ -187,6 +195,7 @@ def pour_settings(reduced):
             dataclasses.replace(base, strategy="checkerboard"),
             dataclasses.replace(base, dtype="float64"),
             dataclasses.replace(base, skin=0.1),
+            dataclasses.replace(base, neighbour_list="all_pairs"),
             dataclasses.replace(base, replicas=big)]
     if not reduced:
         grid += [dataclasses.replace(base, delta=1.0 / 12.0),
@@ -203,17 +212,19 @@ class AnnealKnobs:
     sweeps: int = 4000            # length of the scaled thesis schedule
     delta: float = 1.0 / 6.0      # [d]
     replicas: int = 8
+    neighbour_list: str = "auto"
     label = PourKnobs.label
 
 
 def run_anneal(k: AnnealKnobs, reduced, seed):
     d = 0.75
-    scene = Scene.create(64, (3.0, 3.0, 5.0), d, thermal=True, max_move=k.delta * d)
+    scene = Scene.create(64, (3.0, 3.0, 5.0), d, thermal=True, max_move=k.delta * d,
+                         neighbour_list=k.neighbour_list)
     schedule = schedules.thesis(scale=k.sweeps / 680_000)
     starts = np.stack([initial.random_insertion(scene, seed + r) for r in range(k.replicas)])
     ens = run.make_ensemble(scene, starts, seed=seed)
     chunk = 250  # divides every schedule length of the scan: no frozen surplus sweeps
-    key = ("anneal", k.replicas, chunk)
+    key = ("anneal", k.replicas, chunk, k.neighbour_list)
     res, wall, warm = timed(key, lambda: protocols.anneal(ens, schedules.constant(1.0, chunk),
                                                           chunk=chunk).run.ensemble.state,
                             lambda: protocols.anneal(ens, schedule, chunk=chunk))
@@ -230,6 +241,7 @@ def anneal_settings(reduced):
     lengths = (250, 500, 2000) if reduced else (2000, 6800, 68_000)
     grid = [base] + [dataclasses.replace(base, sweeps=s) for s in lengths]
     grid += [dataclasses.replace(base, delta=1.0 / 3.0), dataclasses.replace(base, delta=1.0 / 12.0),
+             dataclasses.replace(base, neighbour_list="verlet"),
              dataclasses.replace(base, replicas=big)]
     if not reduced:
         grid.append(dataclasses.replace(base, replicas=4))
@@ -250,18 +262,20 @@ class ZKnobs:
     strategy: str = "sequential"
     dtype: str = "float32"
     replicas: int = 8
+    neighbour_list: str = "auto"
     label = PourKnobs.label
 
 
 def run_z(k: ZKnobs, n, seed):
     side = refs.box_side_for(n, ETA)
-    skin = max(2.0, side / 3.0 - 1.0 + 0.05)  # O(N^2) list builder, the fastest here (tests)
+    skin = max(2.0, side / 3.0 - 1.0 + 0.05)  # when a list is used: the O(N^2) builder, fastest here
     every = 5  # one chunk length for equilibration and sampling: one compile
     m = math.ceil(n ** (1.0 / 3.0) - 1e-9)
     with precision(k.dtype):
         scene = Scene.create(n, (side, side, side), 1.0, periodic=(True, True, True), gravity=False,
                              temperature=1.0, max_move=k.delta, neighbour_skin=skin,
-                             strategy=k.strategy, dtype=k.dtype)
+                             strategy=k.strategy, dtype=k.dtype,
+                             neighbour_list=k.neighbour_list if k.strategy == "sequential" else "auto")
         start = initial.lattice(scene, spacing=0.999 * side / m)
         ens = run.make_ensemble(scene, np.stack([start] * k.replicas), seed=seed)
         if k.strategy == "checkerboard":
@@ -283,7 +297,7 @@ def run_z(k: ZKnobs, n, seed):
             # sampling in chunks of `every` sweeps: reuse one compiled chunk length for both
             return run.run_sweeps(e, k.sweeps, chunk=every, callback=histogram)
 
-        key = ("z", n, k.strategy, k.dtype, k.replicas)
+        key = ("z", n, k.strategy, k.dtype, k.replicas, k.neighbour_list)
         res, wall, warm = timed(
             key, lambda: run.run_sweeps(ens, every, chunk=every).ensemble.state, body)
         acc = float(np.sum(res.infos["accepted"]) / max(np.sum(res.infos["attempted"]), 1))
@@ -306,6 +320,7 @@ def z_settings(reduced):
     grid += [dataclasses.replace(base, delta=0.08), dataclasses.replace(base, delta=0.3),
              dataclasses.replace(base, strategy="checkerboard"),
              dataclasses.replace(base, dtype="float64"),
+             dataclasses.replace(base, neighbour_list="verlet"),
              dataclasses.replace(base, replicas=16)]
     if not reduced:
         grid.append(dataclasses.replace(base, replicas=4))

@@ -89,6 +89,9 @@ def _add_scene_args(parser, *, n, diameter, box, temperature=True):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--strategy", choices=("sequential", "checkerboard"), default="sequential")
     parser.add_argument("--dtype", choices=("float32", "float64"), default="float32")
+    parser.add_argument("--neighbour-list", choices=("auto", "verlet", "all_pairs"), default="auto",
+                        help="how trials find the spheres they may hit: a Verlet list, none (all pairs; "
+                             "sequential only) or auto (all pairs for small hot or batched scenes)")
 
 
 def _add_pour_args(parser, max_sweeps=None):
@@ -134,6 +137,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_pour_args(pour)
     pour.add_argument("--strategy", choices=("sequential", "checkerboard"), default="sequential")
     pour.add_argument("--dtype", choices=("float32", "float64"), default="float32")
+    pour.add_argument("--neighbour-list", choices=("auto", "verlet", "all_pairs"), default="auto",
+                      help="how trials find the spheres they may hit: a Verlet list, none (all pairs; "
+                           "sequential only) or auto (all pairs for small hot or batched scenes)")
     _add_outputs(pour)
 
     shake = sub.add_parser("shake", help="pour the thesis's scene, then shake it: every cycle lifts all "
@@ -260,7 +266,8 @@ def _run_pour(args) -> dict:
     from .scene import Scene
 
     scene = Scene.create(args.n, args.box, args.diameter, max_move=args.max_move,
-                         temperature=args.temperature, strategy=args.strategy, dtype=args.dtype)
+                         temperature=args.temperature, strategy=args.strategy, dtype=args.dtype,
+                         neighbour_list=args.neighbour_list)
     spec = RunSpec(scene=scene, init=InitSpec("random", {}), protocols=[ProtocolSpec("pour", _pour_options(args))],
                    seed=args.seed, replicas=args.replicas)
     return execute(spec, args.out, progress=not args.no_progress, checkpoint_every=_checkpoint_every(args))
@@ -272,7 +279,8 @@ def _run_shake(args) -> dict:
     from .scene import Scene
 
     scene = Scene.create(args.n, args.box, args.diameter, max_move=args.max_move,
-                         temperature=args.temperature, strategy=args.strategy, dtype=args.dtype)
+                         temperature=args.temperature, strategy=args.strategy, dtype=args.dtype,
+                         neighbour_list=args.neighbour_list)
     protocols = []
     if args.start_file is None:
         init = InitSpec("random", {})
@@ -296,7 +304,7 @@ def _run_anneal(args) -> dict:
     from .studies import schedule_sweep
 
     scene = Scene.create(args.n, args.box, args.diameter, max_move=args.max_move, thermal=True,
-                         strategy=args.strategy, dtype=args.dtype)
+                         strategy=args.strategy, dtype=args.dtype, neighbour_list=args.neighbour_list)
     texts = args.schedules or [f"thesis:scale={args.scale!r}"]
     schedules = [schedules_lib.parse(t) for t in texts]
     result = schedule_sweep(scene, schedules, replicas=args.replicas, seed=args.seed, quench=args.quench,

@@ -279,9 +279,10 @@ def _sequential_core(scene, order, displacement, log_u, positions, active, neigh
         if any_periodic:
             trial = space.wrap_kernel(trial, side, inverse_side)
         def overlaps_all_pairs(trial):
-            # No list: the trial is tested against every slot (padding and inactive slots are NaN,
-            # so they never overlap; the sphere itself is excluded by index). Dense, gather-free
-            # vector work: for small N it beats any list and never needs a rebuild.
+            # No list: the trial is tested against every slot. The padding row is NaN, inactive
+            # slots are masked by `present` and the sphere itself by its index. Dense,
+            # gather-free vector work that never needs a rebuild (neighbours.auto_all_pairs
+            # says when it beats the list).
             others = flat.reshape((n + 1, 3) + tail)
             dr = others - trial[None]
             if any_periodic:

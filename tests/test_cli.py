@@ -58,6 +58,9 @@ def test_pour_command_small(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "bulk packing frac." in text or "mean height" in text
     assert "trial moves / s" in text
+    # the kernel choice is part of the recorded scene
+    with open(tmp_path / "p" / "summary.json") as f:
+        assert json.load(f)["scene"]["neighbour_list"] == "auto"
 
 
 @pytest.mark.parametrize(
@@ -71,6 +74,8 @@ def test_pour_command_small(tmp_path, capsys):
         (["pour", "--n", "100000"], "n: 100000 spheres have volume"),
         (["pour", "--max-move", "0.5"], "max_move: must be in"),
         (["pour", "--criterion", "magic"], "invalid choice"),
+        (["pour", "--strategy", "checkerboard", "--neighbour-list", "all_pairs"],
+         "neighbour_list: 'all_pairs' exists for strategy 'sequential' only"),
         (["run", "/nonexistent.toml", "--out", "/tmp/x"], "scene file: no such file"),
     ],
 )
