@@ -410,11 +410,11 @@ def report(data, made, fig_dir: Path, report_path: Path, results: Path, rebuilt:
     for longer in longers:
         if not (longer["data"].get("thesis_pour") or longer["data"].get("thesis_shake")):
             continue
-        L += [f"## Longer runs (results in `{longer['label']}`)", "", longer["note"], ""]
-        L += _pour_shake(longer["data"].get("thesis_pour"), longer["data"].get("thesis_shake"), tag=" (longer run)")
+        L += [f"## Further runs (results in `{longer['label']}`)", "", longer["note"], ""]
+        L += _pour_shake(longer["data"].get("thesis_pour"), longer["data"].get("thesis_shake"), tag=" (further run)")
         for key in ("coordination", "spherical_growth", "plane_growth", "g_code", "nn_cdf", "shake_cycles"):
             if key in longer["made"]:
-                L += [f"![{key} (longer run)]({rel(longer['made'][key])})", ""]
+                L += [f"![{key} (further run)]({rel(longer['made'][key])})", ""]
 
     anneal = data["thesis_anneal"]
     if anneal:
@@ -562,7 +562,7 @@ def main(argv=None) -> int:
     p.add_argument("--report", type=Path, default=HERE / "REPORT.md", help="report path")
     p.add_argument("--figures", type=Path, default=None, help="figure directory (default <report dir>/report_figures)")
     p.add_argument("--longer", type=Path, action="append", default=None,
-                   help="a further results directory (longer pour / shake runs) reported in its own section; "
+                   help="a further results directory (other pour / shake runs) reported in its own section; "
                         "may be repeated")
     p.add_argument("--longer-note", type=str, action="append", default=None,
                    help="a sentence describing each --longer directory, in the same order")
@@ -581,6 +581,9 @@ def main(argv=None) -> int:
     made = figures(data, fig_dir)
     rebuilt = "python3 experiments/make_report.py" + (" --run" if args.run else "") + \
               (" --reduced" if args.reduced and args.run else "")
+    if args.results.resolve() != (HERE / "results" / "thesis").resolve():
+        results = args.results.resolve()
+        rebuilt += " --results " + (str(results.relative_to(REPO)) if results.is_relative_to(REPO) else str(results))
     longers = []
     notes = list(args.longer_note or [])
     for i, path in enumerate(args.longer or []):
@@ -589,7 +592,7 @@ def main(argv=None) -> int:
                          "thesis_shake": ldata["thesis_shake"]}, fig_dir / ("longer" if i == 0 else f"longer{i + 1}"))
         label = str(path.resolve().relative_to(REPO)) if path.resolve().is_relative_to(REPO) else str(path)
         longers.append({"data": ldata, "made": lmade, "label": label, "note": notes[i] if i < len(notes) else ""})
-        rebuilt += f" --longer {label}"
+        rebuilt += f" --longer {label}" + (" --longer-note '...'" if i < len(notes) else "")
     report(data, made, fig_dir, args.report, args.results, rebuilt, longers)
     print(f"wrote {args.report} and {len(made)} figures in {fig_dir}")
     return 0
