@@ -524,10 +524,10 @@ def write_markdown(rows, meta, path):
 
 # The one-paragraph guide. Written from the reduced run of this script (see the report of the
 # run it comes from); the automatic lines above it are recomputed on every run.
-GUIDE_PARAGRAPH = """**Which settings to pick (from the reduced run, CPU, load 10-24 on 2 cores).** *Quick
-look*: the defaults: sequential, float32, delta = d/6, default neighbour skin, the plateau
+GUIDE_PARAGRAPH = """**Which settings to pick (from the reduced run, CPU, idle 2 cores).** *Quick look*: the
+defaults: sequential, float32, delta = d/6, the automatic neighbour kernel, the plateau
 criterion at the CLI's tolerance 1e-3 d per window, 4 replicas. The reduced pour (N = 120) then
-lands within 0.002 +- 0.005 of the tightly converged 12-replica reference in ~20 s; loosening the
+lands within 0.002 +- 0.004 of the tightly converged 12-replica reference in ~4 s; loosening the
 tolerance to 5e-3 halves the sweeps but stops the pour early (phi 0.009 low), and a pass cap
 below convergence (1500) leaves it 0.03 low, so a fixed pass count is not a shortcut. For a bulk
 EOS point take >= 1000-2000 sweeps after the melt (250-500 sweeps of 8 replicas read Z 1.5-2.6 %
@@ -535,17 +535,20 @@ low; 2000 sweeps agree with Hansen-Goos to -0.1 +- 0.3 % even at N = 108). *Publ
 figure*: buy accuracy with replicas and convergence, nothing else: plateau tolerance <= 3e-4
 (1.5x the sweeps, no detectable shift), 12-32 replicas (se ~ 1/sqrt(R); one jitted call), N >= 512
 and >= 1e4 sweeps for Z (validation.md: 0.15-0.25 %); quote the spread over replicas. Keep
-float32 (float64 agrees within the errors and costs up to 1.8x), sequential (checkerboard gives
-the same answers but was 5x (pour) to 24x (Z) slower on this CPU; it is for GPUs and large N),
-the default skin (it only sets speed: with the baseline's seeds a skin of 0.1 d or 1.0 d above the
-minimum gives bit-identical packings; the default was the fastest in two repeats, 19-34 s against
-23-53 s and 44-51 s) and delta = d/6 (delta is
-part of the protocol: d/3 and d/2 pour beds 0.010 and 0.022 looser, and are slower because the
-skin grows with delta). An anneal is dominated by its schedule length: phi rose from 0.466 to
-0.566 between 250 and 4000 sweeps of the scaled thesis schedule and was still rising (0.017 from
-2000 to 4000), so no setting here meets even the quick-look tolerance against the reduced
-reference; use the longest schedule you can afford and show that doubling it moves phi by less
-than your error bar (delta = d/12 beat d/6 by 0.011 at 1000 sweeps, d/3 was 0.033 worse)."""
+float32 (float64 agrees within the errors and costs 1.0-1.3x here), sequential (checkerboard
+gives the same answers but was 4x (pour) to 21x (Z) slower on this CPU; it is for GPUs and large
+N), and the default neighbour kernel and skin: they only set speed. The Verlet list and the
+list-free kernel make bit-identical decisions on the same random numbers, and a valid skin never
+changes a packing (``--skin-check``, in the previous run: bit-identical packings for skins 0.1 d and 1.0 d above the
+minimum); their rows differ from the baseline only through their own seeds. The list-free
+kernel, the default for these small hot or batched scenes, was 2.3x faster than the list for the
+anneal and 1.4x for Z. Keep delta = d/6 (delta is part of the protocol: d/3 and d/2 pour beds
+0.010 and 0.022 looser, and are slower because the skin grows with delta). An anneal is dominated
+by its schedule length: phi rose from 0.466 to 0.566 between 250 and 4000 sweeps of the scaled
+thesis schedule and was still rising (0.017 from 2000 to 4000), so no setting here meets even the
+quick-look tolerance against the reduced reference; use the longest schedule you can afford and
+show that doubling it moves phi by less than your error bar (delta = d/12 beat d/6 by 0.011 at
+1000 sweeps, d/3 was 0.033 worse)."""
 
 
 def write_csv(rows, path):
