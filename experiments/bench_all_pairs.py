@@ -13,8 +13,8 @@ diameter d, T* as given), in two states:
 * ``settled``: after 2000 athermal sweeps, where the list is rarely rebuilt.
 
 For each (N, B, state) it prints and writes (``--csv``) the median microseconds per trial move of
-both kernels (``run.run_chunk``, compiled with the exact shapes before timing) and the fraction
-of sweeps that rebuilt the list. The two kernels are bit-identical on the same random numbers
+both kernels (``profile_sweep.time_chunk``: one ``run.run_chunk``, compiled with the exact shapes
+before timing) and the fraction of sweeps that rebuilt the list. The two kernels are bit-identical on the same random numbers
 (``tests/test_metropolis.py``), so only their cost differs.
 
     python3 experiments/bench_all_pairs.py [--sweeps 300] [--repeats 3] [--csv experiments/results/all_pairs.csv]
@@ -26,30 +26,24 @@ import argparse
 import csv
 import os
 import platform
-import statistics
-import time
+import sys
 
 import jax
 import numpy as np
 
-from hsjax import initial, run
-from hsjax.scene import Scene
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import profile_sweep  # noqa: E402  (the shared timing helper of the experiments)
+
+from hsjax import initial, run  # noqa: E402
+from hsjax.scene import Scene  # noqa: E402
 
 SYSTEMS = ((32, 0.9), (64, 0.75), (125, 0.55), (216, 0.45), (343, 0.40))
 
 
-def time_chunk(ens, sweeps, repeats, temperature):
-    table = run.member_table(ens, sweeps, temperature=temperature)
-    jax.block_until_ready(run.run_chunk(ens, table))  # compile with these exact shapes
-    times, rebuilt = [], 0.0
-    for _ in range(repeats):
-        tick = time.perf_counter()
-        state, _, infos = run.run_chunk(ens, table)
-        jax.block_until_ready(state.positions)
-        times.append(time.perf_counter() - tick)
-        rebuilt = float(np.mean(np.asarray(infos.rebuilt)))
-    trials = sweeps * int(np.asarray(ens.state.active).sum())
-    return statistics.median(times) / trials * 1e6, rebuilt
+def us_per_trial(ens, sweeps, repeats, temperature):
+    """(median microseconds per trial move, fraction of sweeps that rebuilt the list)."""
+    rate, infos = profile_sweep.time_chunk(ens, sweeps, repeats, return_infos=True, temperature=temperature)
+    return 1e6 / rate, float(np.mean(np.asarray(infos.rebuilt)))
 
 
 def main(argv=None):
@@ -74,7 +68,7 @@ def main(argv=None):
                 out = {}
                 for all_pairs in (False, True):
                     ens = run.make_ensemble(scene, pos, seed=5, all_pairs=all_pairs)
-                    out[all_pairs] = time_chunk(ens, args.sweeps, args.repeats, temperature)
+                    out[all_pairs] = us_per_trial(ens, args.sweeps, args.repeats, temperature)
                 (us_list, rebuilt), (us_dense, _) = out[False], out[True]
                 rows.append(dict(n=n, batch=batch, state=state, verlet_us_per_trial=round(us_list, 4),
                                  verlet_rebuilt_fraction=round(rebuilt, 3),

@@ -39,9 +39,13 @@ from hsjax.scene import thesis_scene
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
-def time_chunk(ens, sweeps, repeats):
-    """Median trial moves per second of ``sweeps`` sweeps (one jitted chunk), compile excluded."""
-    table = run.member_table(ens, sweeps)
+def time_chunk(ens, sweeps, repeats, return_infos=False, **columns):
+    """Median trial moves per second of ``sweeps`` sweeps (one jitted chunk), compile excluded.
+
+    ``columns`` override the sweep table (``run.member_table``, e.g. ``temperature=...``);
+    ``return_infos=True`` also returns the last timed chunk's per-sweep infos.
+    """
+    table = run.member_table(ens, sweeps, **columns)
     jax.block_until_ready(run.run_chunk(ens, table))  # compile with these exact shapes
     rates = []
     for _ in range(repeats):
@@ -49,7 +53,8 @@ def time_chunk(ens, sweeps, repeats):
         state, _, infos = run.run_chunk(ens, table)
         jax.block_until_ready(state.positions)
         rates.append(float(np.asarray(infos.attempted).sum()) / (time.perf_counter() - tick))
-    return statistics.median(rates)
+    rate = statistics.median(rates)
+    return (rate, infos) if return_infos else rate
 
 
 def with_capacity(ens, capacity):

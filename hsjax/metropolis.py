@@ -297,7 +297,7 @@ def _sequential_core(scene, order, displacement, log_u, positions, active, neigh
             return jnp.any(close & present & not_self, axis=0)
 
         def overlaps(trial):
-            if num_neighbours == 0:
+            if all_pairs:
                 return overlaps_all_pairs(trial)
             # Neighbours in blocks of at most GATHER_BLOCK: XLA:CPU's gather fusion is several
             # times slower per element beyond about 100 gathered elements (measured: 0.62 ms per

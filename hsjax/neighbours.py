@@ -170,7 +170,7 @@ def allocate(scene, positions, active=None, *, margin: float = 1.3, minimum_dens
         raise ValueError(f"all_pairs: the list-free kernel exists for strategy 'sequential' only, "
                          f"the scene's strategy is {scene.strategy!r}")
     if all_pairs is None:
-        choice = getattr(scene, "neighbour_list", "auto")
+        choice = scene.neighbour_list
         if choice == "auto":
             batch = 1 if np.ndim(positions) == 2 else int(np.shape(positions)[0])
             all_pairs = auto_all_pairs(scene, batch)
@@ -241,7 +241,7 @@ def _host_counts(pos, act, diam, box, periodic, skin, grid, side):
     counts = np.zeros(n, dtype=np.int64)
     idx = np.nonzero(act)[0]
     if idx.size:
-        sub = space.wrap_numpy(pos[idx], box, periodic) if any(periodic) else pos[idx].copy()
+        sub = space.wrap_numpy(pos[idx], box, periodic)  # a copy
         d_sub = diam[idx]
         reach = float(d_sub.max()) + skin
         period = np.empty(3)
