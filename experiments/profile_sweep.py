@@ -11,7 +11,8 @@ load of the machine):
   reads, write-back) from the cost of each gathered block of neighbours;
 * the system size (N = 1000 and the 4 x 4 tiling of the bed, N = 16 000): the cost per trial
   must not grow with N;
-* the ensemble size B = 1, 4, 16, 64 (the batch-minor kernel vectorises across members).
+* the ensemble size B = 1, 4, 16, 64 (the batch-minor kernel vectorises across members);
+* one Verlet-list build of the bed, the cost a falling bed pays before nearly every sweep.
 
 The neighbours are gathered in blocks of ``GATHER_BLOCK`` = 32, so the cost rises in steps at
 K = 33, 65, 97. Every timed call is preceded by a compiled warm-up with exactly
@@ -81,12 +82,25 @@ def main(argv=None):
           f"{int((np.asarray(base.state.neighbours[0]) < scene.num_spheres).sum(axis=1).max())}; "
           f"gather block {mp.GATHER_BLOCK}")
     real_max = int((np.asarray(base.state.neighbours[0]) < scene.num_spheres).sum(axis=1).max())
+    # One Verlet-list build of the bed (what a falling bed pays before nearly every sweep).
+    build = lambda: run._build_lists(scene, base.state.positions, base.state.active,  # noqa: E731
+                                     base.diameters, spec=base.spec)[0].block_until_ready()
+    build()  # compile
+    build_times = []
+    for _ in range(max(args.repeats, 5)):
+        tick = time.perf_counter()
+        build()
+        build_times.append(time.perf_counter() - tick)
+    build_ms = 1e3 * statistics.median(build_times)
+    print(f"list build of the bed (K = {base.spec.capacity}, cells {base.spec.grid} x {base.spec.cell_capacity}): "
+          f"{build_ms:.2f} ms", flush=True)
     # Only capacities that hold every listed neighbour: a truncated list lets spheres move into
     # unlisted contacts, which makes the bed drift and rebuild every sweep (not a timing probe).
     for capacity in sorted({real_max, base.spec.capacity, 64, 96, 128}):
         ens = with_capacity(base, capacity)
         rate = time_chunk(ens, args.sweeps, args.repeats)
-        rows.append(dict(n=1000, batch=1, capacity=capacity, trial_moves_per_second=rate, us_per_trial=1e6 / rate))
+        rows.append(dict(n=1000, batch=1, capacity=capacity, trial_moves_per_second=rate, us_per_trial=1e6 / rate,
+                         list_build_ms=build_ms if capacity == base.spec.capacity else ""))
         print(f"N = 1000  B = 1  K = {capacity:3d}: {rate:10.3g} trial/s ({1e6 / rate:.3f} us/trial)", flush=True)
     tiles = np.concatenate([bed + np.array([3.0 * i, 3.0 * j, 0.0]) for i in range(4) for j in range(4)])
     big = run.make_ensemble(thesis_scene(n=16000, box=(12.0, 12.0, 5.0)), tiles[None], seed=3)
@@ -110,7 +124,7 @@ def main(argv=None):
     print(f"load average at end {os.getloadavg()}")
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]), restval="")
         writer.writeheader()
         writer.writerows(rows)
     return 0
