@@ -9,7 +9,9 @@
    d = 0.75) as one ensemble of 8, against the same 8 members run one by one (``select_members``,
    same keys: the same trajectories).
 4. The system-size scan (N = 64/125/216/343/1000, d = 0.75/0.55/0.45/0.40/0.3, same box) as one
-   padded ensemble, against the same systems run one by one as their own (unpadded) scenes.
+   ``studies.size_scan`` call in the padded layout (one ensemble, every member padded to 1000
+   slots), in the grouped layout (one ensemble per system, the systems side by side in host
+   threads; also with one thread), against the same members run one by one.
 
 Times are sampling wall times after compilation (every timed call is preceded by a compiled
 warm-up of the same shapes), except the "incl. compile" column of the comparisons, which adds the
@@ -77,24 +79,34 @@ def bench_pour_and_shake(args):
     return out
 
 
-def _compare(batch_fn, single_fns, members, trial_moves):
-    """Time a batched call and the same members one by one (after compiled warm-ups)."""
+def _compare(batch_fn, single_fns, members, trial_moves, fresh=False):
+    """Time a batched call and the same members one by one (after compiled warm-ups).
+
+    ``fresh``: empty JAX's compilation caches first, so that the "incl. compile" figures do not
+    profit from programs an earlier comparison compiled."""
+    if fresh:
+        jax.clear_caches()
     t0 = time.perf_counter()
     batch_fn(warm=True)
     batch_compile = time.perf_counter() - t0
     _, batch_s = _timed(lambda: batch_fn(warm=False))
     single_s, single_compile = 0.0, 0.0
+    if fresh:
+        jax.clear_caches()
     for fn in single_fns:
         t0 = time.perf_counter()
         fn(warm=True)
         single_compile += time.perf_counter() - t0
         _, dt = _timed(lambda: fn(warm=False))
         single_s += dt
-    return dict(members=members, batch_s=batch_s, one_by_one_s=single_s, speedup=single_s / batch_s,
-                batch_trial_moves_per_s=trial_moves / batch_s, one_by_one_trial_moves_per_s=trial_moves / single_s,
-                batch_incl_compile_s=batch_s + batch_compile,
-                one_by_one_incl_compile_s=single_s + single_compile,
-                speedup_incl_compile=(single_s + single_compile) / (batch_s + batch_compile))
+    out = dict(members=members, batch_s=batch_s, batch_trial_moves_per_s=trial_moves / batch_s,
+               batch_incl_compile_s=batch_s + batch_compile)
+    if single_fns:
+        out.update(one_by_one_s=single_s, speedup=single_s / batch_s,
+                   one_by_one_trial_moves_per_s=trial_moves / single_s,
+                   one_by_one_incl_compile_s=single_s + single_compile,
+                   speedup_incl_compile=(single_s + single_compile) / (batch_s + batch_compile))
+    return out
 
 
 def bench_schedule_sweep(args):
@@ -132,28 +144,81 @@ def bench_schedule_sweep(args):
     return result
 
 
-def bench_size_scan(args):
-    sweeps = args.scan_sweeps
-    systems = list(studies.THESIS_SIZES)
-    ens, _, _ = studies.padded_ensemble(systems, (3.0, 3.0, 5.0), replicas=args.scan_replicas, seed=2)
-    chunk = 100
+def _scan_phase(systems, box, replicas, starts, sweeps, fresh):
+    """One phase of :func:`bench_size_scan`: both layouts and one by one from ``starts``."""
 
-    def batch(warm):
-        return run.run_sweeps(ens, chunk if warm else sweeps, chunk=chunk)
+    def protocol():
+        return [dict(kind="sample", equilibrate=sweeps, sweeps=100, every=100)]
+
+    def scan(layout, workers=None):
+        def fn(warm):
+            return studies.size_scan(systems, box, replicas=replicas, seed=2, positions=starts, layout=layout,
+                                     workers=workers, protocols=protocol())
+        return fn
 
     singles = []
-    for s, (n, d) in enumerate(systems):
-        scene = Scene.create(n, (3.0, 3.0, 5.0), d)
-        starts = np.stack([initial.random_insertion(scene, 100 * s + r) for r in range(args.scan_replicas)])
-        for r in range(args.scan_replicas):
-            one = run.make_ensemble(scene, starts[r:r + 1], seed=10 * s + r)
-            singles.append(lambda warm, one=one: run.run_sweeps(one, chunk if warm else sweeps, chunk=chunk))
-    real = sum(n for n, _ in systems) * args.scan_replicas
-    result = _compare(batch, singles, ens.size, real * sweeps)
-    result.update(systems=[list(s) for s in systems], replicas=args.scan_replicas, sweeps=sweeps,
-                  n_max=1000, padded_slot_fraction=1 - real / (ens.size * 1000),
-                  note="one by one = each system its own unpadded scene (one compile each)")
-    return result
+    for s, system in enumerate(systems):
+        for r in range(replicas):
+            def fn(warm, system=system, start=starts[s][r:r + 1], seed=10 * s + r):
+                return studies.size_scan([system], box, replicas=1, seed=seed, positions=[start],
+                                         layout="grouped", workers=1, protocols=protocol())
+            singles.append(fn)
+    real = sum(n for n, _ in systems) * replicas
+    out = dict(sweeps=sweeps + 100)
+    for label, batch in (("padded", scan("padded")), ("grouped", scan("grouped")),
+                         ("grouped_1_worker", scan("grouped", workers=1))):
+        out[label] = _compare(batch, singles if label == "padded" else [], len(systems) * replicas,
+                              real * (sweeps + 100), fresh=fresh)
+        print(label, json.dumps(out[label]), flush=True)
+    one_by_one = out["padded"]
+    for label in ("grouped", "grouped_1_worker"):  # one by one was timed once, alongside padded
+        row = out[label]
+        for key in ("one_by_one_s", "one_by_one_trial_moves_per_s", "one_by_one_incl_compile_s"):
+            row[key] = one_by_one[key]
+        row["speedup"] = row["one_by_one_s"] / row["batch_s"]
+        row["speedup_incl_compile"] = row["one_by_one_incl_compile_s"] / row["batch_incl_compile_s"]
+    return out
+
+
+def bench_size_scan(args):
+    """The thesis's size scan through the public call, in both layouts (and the grouped one with a
+    single worker thread), against its members run one by one (each its own one-member
+    ``size_scan`` of its system: the same code path, its own compile per system).
+
+    Two phases, because they cost differently:
+
+    * ``falling``: from the random insertions, ``--scan-fall-sweeps`` sweeps: spheres fall, and the
+      Verlet lists are rebuilt in most sweeps (cost per member, no gain from batching);
+    * ``settled``: from the beds after a ``--scan-settle``-sweep pour (grouped, untimed),
+      ``--scan-sweeps`` sweeps: a settled bed, where a pour to convergence spends most of its
+      passes (tens of thousands).
+
+    Each run is ``equilibrate`` sweeps plus one 100-sweep sample chunk, in chunks of 100, from the
+    same starts (passed as ``positions``). Each call is made twice and the second is timed: a
+    compacting bed outgrows its first neighbour-list capacity, and the reallocated shapes compile
+    during the first call, so a shorter warm-up would leave compilation inside the timed call.
+    The "incl. compile" figures are the first calls; in the settled phase JAX's caches are emptied
+    before each approach, so that none profits from another's compiled programs."""
+    replicas = args.scan_replicas
+    systems = list(studies.THESIS_SIZES)
+    box = (3.0, 3.0, 5.0)
+    inserted = [np.asarray(ens.state.positions, np.float64)
+                for ens, _ in studies.grouped_ensembles(systems, box, replicas=replicas, seed=2)]
+    real = sum(n for n, _ in systems) * replicas
+    out = dict(systems=[list(s) for s in systems], replicas=replicas, n_max=1000,
+               padded_slot_fraction=1 - real / (len(systems) * replicas * 1000), cpu_count=os.cpu_count(),
+               note="one by one = each member its own one-member size_scan of its system; batch = one "
+                    "size_scan call; every approach from the same starts")
+    out["falling"] = _scan_phase(systems, box, replicas, inserted, args.scan_fall_sweeps, fresh=False)
+    t0 = time.perf_counter()
+    settle = studies.size_scan(systems, box, replicas=replicas, seed=2, positions=inserted, layout="grouped",
+                               protocols=[dict(kind="pour", window=500, tolerance=1e-3, max_sweeps=args.scan_settle,
+                                               chunk=100)])
+    settled = [settle.final_positions(s) for s in range(len(systems))]
+    out["settle"] = dict(sweeps=args.scan_settle, wall_s=time.perf_counter() - t0,
+                         bulk_packing_fraction=[row["bulk_packing_fraction"]["mean"] for row in settle.table])
+    out["settled"] = _scan_phase(systems, box, replicas, settled, args.scan_sweeps, fresh=True)
+    return out
 
 
 def main():
@@ -164,11 +229,17 @@ def main():
     parser.add_argument("--cycle-cap", type=int, default=None, help="passes per shake cycle at most "
                         "(500 reduced; 40,000)")
     parser.add_argument("--anneal-sweeps", type=int, default=None, help="schedule length (2,000; 68,000)")
-    parser.add_argument("--scan-sweeps", type=int, default=None, help="size-scan sweeps (300; 5,000)")
+    parser.add_argument("--scan-sweeps", type=int, default=None, help="size-scan sweeps on settled beds "
+                        "(300; 2,000)")
+    parser.add_argument("--scan-fall-sweeps", type=int, default=None, help="size-scan sweeps from the "
+                        "insertions (200; 1,000)")
+    parser.add_argument("--scan-settle", type=int, default=None, help="pour before the settled phase "
+                        "(1,000; 4,000)")
     parser.add_argument("--scan-replicas", type=int, default=None, help="members per system (1; 3)")
     args = parser.parse_args()
     defaults = dict(pour_cap=(5000, 100_000), cycle_cap=(500, 40_000), anneal_sweeps=(2000, 68_000),
-                    scan_sweeps=(300, 5000), scan_replicas=(1, 3))
+                    scan_sweeps=(300, 2000), scan_fall_sweeps=(200, 1000), scan_settle=(1000, 4000),
+                    scan_replicas=(1, 3))
     for name, (quick, full) in defaults.items():
         if getattr(args, name) is None:
             setattr(args, name, quick if args.reduced else full)

@@ -488,7 +488,10 @@ def report(data, made, fig_dir: Path, report_path: Path, results: Path, rebuilt:
                          f"{r['thesis_mean_height']:.3f}" if r["thesis_mean_height"] else "–", fmt(r["mean_height"]),
                          f"{min(r['passes'])}-{max(r['passes'])}"))
         L += ["## System size (Sec. 4.4, Fig. 4.10)", "",
-              f"One batched call (`studies.size_scan`, padded to 1000 slots), settings {sizes['settings']}.", "",
+              "One call (`studies.size_scan`, "
+              + ("one unpadded ensemble per size, the sizes side by side in threads"
+                 if sizes["settings"].get("layout") == "grouped" else "padded to 1000 slots")
+              + f"), settings {sizes['settings']}.", "",
               table(("N", "d [in]", "L/d", "thesis φ", "hsjax φ plane growth", "hsjax φ whole bed", "hsjax φ bulk",
                      "Z(1.05)", "thesis Z̄ [in]", "hsjax Z̄ [in]", "passes"), rows), "",
               "Z̄ is the mean centre height (the thesis's 'normalised configuration energy' table gives g·Z̄; its implied "

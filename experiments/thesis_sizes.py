@@ -1,10 +1,12 @@
 """Thesis system-size study (Park 1990, Sec. 4.4, Fig. 4.10; seed-spec 9.2).
 
 N = 64 / 125 / 216 / 343 spheres of d = 0.75 / 0.55 / 0.45 / 0.40 in, plus the 1000 of
-d = 0.3 in, all in the 3 x 3 in floor (periodic x, y), delta = d/6, athermal, poured as **one**
-batched call (:func:`hsjax.studies.size_scan`: every member padded to 1000 slots with inactive
-spheres, each with its own diameters, step and masses), ``--replicas`` members per size (the
-thesis ran each size 3 times).
+d = 0.3 in, all in the 3 x 3 in floor (periodic x, y), delta = d/6, athermal, poured in **one**
+call (:func:`hsjax.studies.size_scan`), ``--replicas`` members per size (the thesis ran each size
+3 times). ``--layout padded``: one ensemble, every member padded to 1000 slots with inactive
+spheres, each with its own diameters, step and masses; ``--layout grouped``: one unpadded
+ensemble per size, the sizes run side by side in threads; ``auto`` (default) is grouped on a CPU.
+The stored full-form results (``results/thesis_full``) were made with the padded layout.
 
 Reported per size: the bulk packing fraction where the bed is deep enough for the 3 d / 2 d
 margins, the whole-bed fraction, the plane-growth mean over the thesis's heights (C.5 style), the
@@ -42,6 +44,7 @@ def parser():
     p.add_argument("--systems", type=str, default=None,
                    help="comma-separated n:d pairs (default the thesis's 64:0.75,125:0.55,216:0.45,"
                         "343:0.40,1000:0.3)")
+    p.add_argument("--layout", choices=studies.LAYOUTS, default="auto", help="size-scan layout")
     return p
 
 
@@ -72,24 +75,18 @@ def main(argv=None) -> dict:
     result = studies.size_scan(systems, (3.0, 3.0, 5.0), replicas=int(s["replicas"]), seed=args.seed,
                                protocols=[{"kind": "pour", "window": int(s["window"]),
                                                "tolerance": float(s["tolerance"]),
-                                               "max_sweeps": int(s["max_sweeps"])}])
+                                               "max_sweeps": int(s["max_sweeps"])}], layout=args.layout)
     scan_s = time.perf_counter() - t
-    ens = result.ensemble
-    pos = np.asarray(ens.state.positions, np.float64)
-    diam = np.asarray(ens.diameters, np.float64)
-    act = np.asarray(ens.state.active)
-    box = np.asarray(ens.scene.box, np.float64)
+    box = result.box
     pours = [p for p in result.summary["protocols"] if p["kind"] == "pour"]
-    passes = np.asarray(pours[-1]["passes"]) if pours else np.full(len(pos), -1)
+    passes = np.asarray(pours[-1]["passes"]) if pours else np.full(len(result.members), -1)
     t = time.perf_counter()
     rows = []
     for k, (n, d) in enumerate(result.systems):
-        sel = np.flatnonzero(result.members == k)
-        # analyse each system on its own active spheres (drop the padding slots)
-        p = pos[sel][:, : n]
-        assert act[sel][:, :n].all() and not act[sel][:, n:].any()
-        tables = tc.thesis_tables(p, diam[sel][:, :n], box, (True, True, False), spherical=False,
-                                  voronoi=False)
+        sel = result.system_members(k)
+        # analyse each system on its own spheres (no padding slots, whatever the layout)
+        tables = tc.thesis_tables(result.final_positions(k), result.final_diameters(k), box,
+                                  (True, True, False), spherical=False, voronoi=False)
         sm = tables["summary"]
         ref = THESIS.get(n, (None, None))
         rows.append({"n": n, "diameter": d, "floor_over_d": 3.0 / d, "passes": passes[sel],
@@ -104,7 +101,8 @@ def main(argv=None) -> dict:
                          "overlapping_spheres": sm["checks/overlapping_spheres"],
                          "replicas": tables["replicas"]})
     analysis_s = time.perf_counter() - t
-    payload = {"study": "thesis_sizes", "form": tc.form_label(args.reduced, s, REDUCED, FULL), "settings": s,
+    payload = {"study": "thesis_sizes", "form": tc.form_label(args.reduced, s, REDUCED, FULL),
+               "settings": dict(s, layout=result.layout),
                    "seed": args.seed, "systems": rows, "trial_moves": result.summary.get("trial_moves"),
                    "wall_time_s": {"total": timer.total(), "size_scan_s": scan_s, "analysis_s": analysis_s,
                                     "note": "size_scan_s includes insertion and the jit compilation"},

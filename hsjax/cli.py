@@ -174,7 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
     anneal.add_argument("--chunk", type=_positive_int("--chunk"), default=500)
     _add_outputs(anneal)
 
-    scan = sub.add_parser("scan", help="system sizes in one batched ensemble (default the thesis's "
+    scan = sub.add_parser("scan", help="system sizes in one call (default the thesis's "
                           "N = 64/125/216/343/1000 with d = 0.75/0.55/0.45/0.40/0.3, 3 x 3 x 5 box)")
     scan.add_argument("--systems", default="64:0.75,125:0.55,216:0.45,343:0.40,1000:0.3",
                       help="comma-separated N:d pairs")
@@ -186,6 +186,12 @@ def build_parser() -> argparse.ArgumentParser:
     scan.add_argument("--max-move-fraction", type=_positive_float("--max-move-fraction"), default=1.0 / 6.0,
                       help="each member's delta / d")
     scan.add_argument("--dtype", choices=("float32", "float64"), default="float32")
+    scan.add_argument("--layout", choices=("auto", "padded", "grouped"), default="auto",
+                      help="padded: one ensemble, every member padded to the largest N; grouped: one "
+                      "ensemble per system, run side by side in threads; auto (default): grouped on a "
+                      "CPU, padded on an accelerator")
+    scan.add_argument("--workers", type=_positive_int("--workers"), default=None,
+                      help="grouped layout: systems run at once (default the CPU count)")
     _add_pour_args(scan, max_sweeps=44000)
     _add_outputs(scan)
 
@@ -223,7 +229,7 @@ def _print_summary(summary: dict) -> None:
             lines.append(f"pour passes         {proto['passes']} (converged: {proto['converged']})")
         elif proto["kind"] == "shake":
             lines.append(f"shake cycles        {proto['cycles']} (amplitude {proto['amplitude'][0]:.4g})")
-            for rec in proto["records"]:
+            for rec in proto["records"] if isinstance(proto["records"], list) else []:
                 phi = rec["bulk_packing_fraction"]
                 text = ", ".join("-" if v is None else f"{v:.4f}" for v in phi)
                 lines.append(f"  cycle {rec['cycle']:<3d}        passes {rec['passes']}  bulk phi {text}")
@@ -329,7 +335,7 @@ def _run_scan(args) -> dict:
     result = size_scan(systems, args.box, replicas=args.replicas, seed=args.seed, protocols=[pour],
                        temperature=args.temperature, max_move_fraction=args.max_move_fraction,
                        dtype=args.dtype, out_dir=args.out, progress=not args.no_progress,
-                       checkpoint_every=_checkpoint_every(args))
+                       checkpoint_every=_checkpoint_every(args), layout=args.layout, workers=args.workers)
     return result.summary
 
 
@@ -350,6 +356,17 @@ def _run_file(args) -> dict:
     return execute(spec, args.out, replicas=args.replicas, progress=not args.no_progress,
                    trace_every=args.trace_every,
                    checkpoint_every=DEFAULT_CHECKPOINT_EVERY if every is None else every)
+
+
+def _holds_checkpoints(out) -> bool:
+    """Whether a run folder (or a grouped scan's system folders) holds checkpoints."""
+    from .studies import is_grouped_scan
+
+    folders = [out]
+    if is_grouped_scan(out):
+        folders += [os.path.join(out, f) for f in sorted(os.listdir(out))
+                    if os.path.isdir(os.path.join(out, f))]
+    return any(os.path.isdir(os.path.join(f, "checkpoints")) for f in folders)
 
 
 def main(argv=None) -> int:
@@ -383,7 +400,7 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         out = getattr(args, "resume", None) or getattr(args, "out", None)
         hint = ""
-        if out and os.path.isdir(os.path.join(out, "checkpoints")):
+        if out and _holds_checkpoints(out):
             hint = f" (checkpoint saved; continue with: hsjax run --resume {out})"
         print("hsjax: interrupted" + hint, file=sys.stderr)
         return 130

@@ -589,7 +589,9 @@ def resume(run_dir, spec: Optional[RunSpec] = None, *, replicas: Optional[int] =
     """Continue a run from its latest checkpoint (bit-identical to an uninterrupted run).
 
     Args:
-        run_dir: the run's output folder (holding ``checkpoints/``).
+        run_dir: the run's output folder (holding ``checkpoints/``), or the top folder of a size
+            scan in the grouped layout (:func:`hsjax.studies.resume_size_scan`, which resumes
+            every system's folder).
         spec: optional scene file; it must describe the same run (scene, seed, replicas, init,
             protocols) as the checkpoint.
         replicas: optional, checked against the checkpoint like ``spec``.
@@ -599,6 +601,22 @@ def resume(run_dir, spec: Optional[RunSpec] = None, *, replicas: Optional[int] =
     Raises:
         CheckpointError: no checkpoint, a corrupt one, or one that belongs to another run.
     """
+    from . import studies
+
+    if studies.is_grouped_scan(run_dir):
+        if spec is not None or replicas is not None or out_dir is not None:
+            raise ckpt_lib.CheckpointError(
+                f"--resume {os.fspath(run_dir)!r}: a grouped size scan resumes from its own run.json; "
+                "give no scene file, --replicas or --out")
+        return studies.resume_size_scan(run_dir, progress=progress, checkpoint_every=checkpoint_every,
+                                        chunk_hook=chunk_hook).summary
+    return _resume_job(run_dir, spec, replicas=replicas, out_dir=out_dir, progress=progress,
+                       checkpoint_every=checkpoint_every, chunk_hook=chunk_hook)[0]
+
+
+def _resume_job(run_dir, spec=None, *, replicas=None, out_dir=None, progress=True, checkpoint_every=None,
+                chunk_hook=None):
+    """:func:`resume` of one job's folder; returns ``(summary, job)``."""
     folder = checkpoint_folder(run_dir)
     checkpointer = ckpt_lib.Checkpointer(folder)
     tree, meta = checkpointer.restore()
@@ -640,4 +658,4 @@ def resume(run_dir, spec: Optional[RunSpec] = None, *, replicas: Optional[int] =
     if job.checkpointer is not None:
         job.checkpointer = ckpt_lib.Checkpointer(folder)
     job.load(tree, meta)
-    return job.run()
+    return job.run(), job

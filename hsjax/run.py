@@ -19,6 +19,8 @@ the requested total are run frozen (they change nothing).
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import dataclasses
 import functools
 import math
@@ -201,6 +203,21 @@ def select_members(ens: Ensemble, members) -> Ensemble:
     return dataclasses.replace(ens, state=jax.tree_util.tree_map(take, ens.state),
                                member_keys=take(ens.member_keys), diameters=take(ens.diameters),
                                weights=take(ens.weights), defaults=defaults, sharding=None)
+
+
+# A prefix for progress-bar descriptions, set per thread by callers that run several jobs at
+# once (a grouped size scan runs one job per system in a thread pool: "N=1000 pour").
+_PROGRESS_LABEL = contextvars.ContextVar("hsjax_progress_label", default="")
+
+
+@contextlib.contextmanager
+def progress_label(prefix: str):
+    """Prefix every progress bar started in this context (this thread) with ``prefix``."""
+    token = _PROGRESS_LABEL.set(str(prefix))
+    try:
+        yield
+    finally:
+        _PROGRESS_LABEL.reset(token)
 
 
 DEFAULT_KEYS = ("temperature", "max_move", "gravity_strength")
@@ -429,7 +446,8 @@ def run_sweeps(
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=num_sweeps, initial=first_sweep, desc=description, file=sys.stderr, leave=False,
+        bar = tqdm(total=num_sweeps, initial=first_sweep, desc=_PROGRESS_LABEL.get() + description,
+                   file=sys.stderr, leave=False,
                    disable=not sys.stderr.isatty() and progress != "always")
     done, reruns, wall, trials = first_sweep, 0, 0.0, 0
     collected = []

@@ -2,7 +2,31 @@
 
 **Size scans** (:func:`size_scan`, ``hsjax scan``). The thesis's study (seed-spec 9: N = 64,
 125, 216, 343 with d = 0.75, 0.55, 0.45, 0.40 in the same 3 x 3 x 5 box, plus 1000 with d = 0.3)
-runs as *one* ensemble: every member is padded to the largest N with inactive slots, which never
+runs in one call, in one of two layouts (``layout=``):
+
+* ``"padded"``: *one* ensemble of every member, each padded to the largest N (below);
+* ``"grouped"``: one ensemble per system, its replicas batched, no padding; the systems' jobs run
+  side by side in a pool of host threads (``workers``, default one per CPU core), each on its own
+  compiled program, and their outputs are merged into one summary and one ``final.*`` set.
+* ``"auto"`` (default): grouped on a CPU backend, padded on an accelerator.
+
+Why two: a CPU executes every slot of a padded sweep, so with the thesis's sizes (65 % of the
+slots padding) one padded call costs about twice the members run one by one
+(``experiments/bench_protocols.py``), while the grouped layout runs no padding and keeps both
+cores busy. An accelerator runs the members of one program in parallel, which is what padding
+pays for. Both layouts give every member the same start (the same insertion key) and the same
+member key; they differ in the sequential visiting order (a permutation of N_max slots against
+one of the system's own n), so they agree in distribution, not bit for bit. A grouped member is
+bit-identical to its system run alone with the same keys (tested).
+
+The grouped output folder holds ``run.json``, ``starts.npz`` (every member's start),
+``summary.json``, ``size_scan.csv``, ``trace.csv`` (global member numbers) and ``final.npz`` /
+``final.gsd`` / ``final.xyz`` in the padded layout's format (members padded to N_max with an
+``active`` mask, one frame per member), plus one complete run folder per system
+(``system_00_n64``, ...: its own checkpoints, trace, cycles, samples and trajectories).
+``hsjax run --resume OUT`` resumes every system from its own latest checkpoint.
+
+**Padded layout.** Every member is padded to the largest N with inactive slots, which never
 move and never collide (they are left out of the neighbour lists and of every sweep). Each member
 has its own diameters (the scene is polydisperse-flagged so per-member diameters are honoured),
 its own trial step ``delta = max_move_fraction * d`` and its own masses ``m = d_ref / d``
@@ -26,13 +50,17 @@ schedule, the final bulk packing fraction's mean, standard deviation and standar
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import math
+import os
+import threading
 import time
 from typing import Optional, Sequence
 
 import numpy as np
 
+from . import io as io_lib
 from . import rng as rng_lib
 from . import run as run_lib
 from . import schedules as schedules_lib
@@ -42,8 +70,12 @@ from .scene import Scene
 __all__ = [
     "THESIS_SIZES",
     "padded_ensemble",
+    "grouped_ensembles",
     "park_positions",
     "size_scan",
+    "resume_size_scan",
+    "plan_jobs",
+    "ScanJob",
     "SizeScanResult",
     "schedule_sweep",
     "ScheduleSweepResult",
@@ -162,6 +194,51 @@ def padded_ensemble(systems, box=(3.0, 3.0, 5.0), *, replicas: int = 1, seed=0, 
     return ens, members, scene
 
 
+def grouped_ensembles(systems, box=(3.0, 3.0, 5.0), *, replicas: int = 1, seed=0, temperature: float = 0.0,
+                      thermal: Optional[bool] = None, max_move_fraction: float = 1.0 / 6.0,
+                      periodic=(True, True, False), dtype: str = "float32", strategy: str = "sequential",
+                      max_attempts: Optional[int] = None, positions=None):
+    """One unpadded ensemble per system, the grouped layout of :func:`size_scan`.
+
+    Member ``b = s * replicas + r`` (system-major, as :func:`padded_ensemble`) gets the same
+    insertion key and member key as in the padded layout, so it starts from the same
+    configuration; every system's ensemble shares the scan's order key. System ``s`` is its own
+    scene ``Scene.create(n_s, box, d_s, ...)`` with ``delta = max_move_fraction * d_s``, so a
+    member is bit-identical to that scene run alone with the same keys.
+
+    Args: as :func:`padded_ensemble`.
+
+    Returns:
+        ``[(ensemble, members (R,) global member numbers), ...]``, one per system.
+    """
+    from . import initial
+
+    systems = _systems(systems)
+    replicas = int(replicas)
+    if replicas < 1:
+        raise ValueError(f"replicas: must be >= 1, got {replicas}")
+    order_key, member_keys, init_keys = rng_lib.ensemble_keys(seed, len(systems) * replicas)
+    out = []
+    for s, (n, d) in enumerate(systems):
+        try:
+            scene = Scene.create(n, box, d, temperature=temperature, thermal=thermal,
+                                 max_move=max_move_fraction * d, periodic=periodic, dtype=dtype, strategy=strategy)
+        except ValueError as exc:
+            raise ValueError(f"systems[{s}] = ({n}, {d}): {exc}") from None
+        members = np.arange(s * replicas, (s + 1) * replicas)
+        starts = []
+        for r, b in enumerate(members):
+            if positions is not None:
+                start = np.asarray(positions[s], np.float64)
+                starts.append(initial.from_array(scene, start if start.ndim == 2 else start[r]))
+            else:
+                starts.append(initial.random_insertion(scene, init_keys[b], max_attempts=max_attempts))
+        ens = run_lib.make_ensemble(scene, np.stack(starts), order_key=order_key,
+                                    member_keys=member_keys[members[0]:members[-1] + 1])
+        out.append((ens, members))
+    return out
+
+
 def group_statistics(values, groups, num_groups: int) -> list:
     """Per group: mean, standard deviation (ddof 1), standard error, count, values (NaN ignored)."""
     values = np.asarray([np.nan if v is None else v for v in values], np.float64)
@@ -207,8 +284,11 @@ class SizeScanResult:
         members: (B,) system index of each member.
         table: per system: ``n``, ``diameter``, ``bulk_packing_fraction`` (mean, std, sem, values)
             and, after a pour, ``passes`` per member.
-        ensemble: the final ensemble.
-        samples: ``(positions (B, S, N, 3), sweeps (S,))`` of the last sample protocol, or None.
+        ensemble: the final padded ensemble (padded layout; None in the grouped one).
+        samples: ``(positions (B, S, N, 3), sweeps (S,))`` of the last sample protocol, or None;
+            in the grouped layout a list with one such pair (or None) per job.
+        layout: ``"padded"`` or ``"grouped"``.
+        jobs: grouped layout: one :class:`ScanJob` per job (None when padded).
     """
 
     summary: dict
@@ -217,14 +297,83 @@ class SizeScanResult:
     table: list
     ensemble: object = None
     samples: object = None
+    layout: str = "padded"
+    jobs: Optional[list] = None
+
+    def system_members(self, system: int) -> np.ndarray:
+        """Global member numbers of system ``system``."""
+        return np.flatnonzero(np.asarray(self.members) == system)
+
+    def _stack(self, system, field):
+        n = self.systems[system][0]
+        if self.layout == "grouped":
+            return np.concatenate([np.asarray(getattr(j.ensemble, field) if field == "diameters" else
+                                              j.ensemble.state.positions, np.float64)
+                                   for j in self.jobs if j.system == system])
+        ens = self.ensemble
+        values = ens.diameters if field == "diameters" else ens.state.positions
+        return np.asarray(values, np.float64)[self.system_members(system)][:, :n]
+
+    def final_positions(self, system: int) -> np.ndarray:
+        """(R, n, 3) final positions of the system's members, without padding slots [length]."""
+        return self._stack(system, "positions")
+
+    def final_diameters(self, system: int) -> np.ndarray:
+        """(R, n) the system's members' diameters [length]."""
+        return self._stack(system, "diameters")
+
+    @property
+    def box(self) -> np.ndarray:
+        ens = self.ensemble if self.layout == "padded" else self.jobs[0].ensemble
+        return np.asarray(ens.scene.box, np.float64)
+
+
+@dataclasses.dataclass
+class ScanJob:
+    """One job of a grouped size scan: some (or all) replicas of one system, batched.
+
+    Attributes:
+        system: the system index.
+        members: (R_j,) global member numbers.
+        folder: its run folder's name under the scan's output folder.
+        ensemble: its final ensemble.
+    """
+
+    system: int
+    members: np.ndarray
+    folder: str
+    ensemble: object = None
+
+
+LAYOUTS = ("auto", "padded", "grouped")
+
+
+def resolve_layout(layout: str) -> str:
+    """``"padded"`` or ``"grouped"``; ``"auto"`` is grouped on a CPU backend, padded otherwise."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout: expected one of {', '.join(LAYOUTS)}, got {layout!r}")
+    if layout == "auto":
+        import jax
+
+        return "grouped" if jax.default_backend() == "cpu" else "padded"
+    return layout
+
+
+def _check_workers(workers) -> Optional[int]:
+    if workers is None:
+        return None
+    if isinstance(workers, bool) or int(workers) != workers or int(workers) < 1:
+        raise ValueError(f"workers: expected an integer >= 1 (host threads), got {workers!r}")
+    return int(workers)
 
 
 def size_scan(systems=THESIS_SIZES, box=(3.0, 3.0, 5.0), *, replicas: int = 3, seed=0, protocols=None,
               temperature: float = 0.0, thermal: Optional[bool] = None, max_move_fraction: float = 1.0 / 6.0,
               dtype: str = "float32", strategy: str = "sequential", out_dir: Optional[str] = None,
               progress: bool = False, trace_every: int = 100, checkpoint_every: int = 0,
-              chunk_hook=None, positions=None) -> SizeScanResult:
-    """Run systems of different N and diameter in one batched ensemble (padded to the largest N).
+              chunk_hook=None, positions=None, layout: str = "auto",
+              workers: Optional[int] = None) -> SizeScanResult:
+    """Run systems of different N and diameter in one call (see the module notes on layouts).
 
     Args:
         systems: ``[(n, diameter), ...]`` (default the thesis's five sizes).
@@ -234,10 +383,16 @@ def size_scan(systems=THESIS_SIZES, box=(3.0, 3.0, 5.0), *, replicas: int = 3, s
         protocols: protocol list (dicts ``{"kind": ..., options}`` or ProtocolSpecs); default a
             pour with the plateau criterion (window 500, tolerance 2e-4 d, at most 44,000
             passes, as the thesis's Sec. 4.4 runs).
-        temperature, thermal, max_move_fraction, dtype, strategy: see :func:`padded_ensemble`.
+        temperature, thermal, max_move_fraction, dtype, strategy: see :func:`padded_ensemble`
+            (``max_move_fraction`` in (0, 0.5]; the padded layout also caps every member's delta
+            at half the scan's smallest diameter, the grouped one gives each ``fraction * d``).
         out_dir, progress, trace_every, checkpoint_every, chunk_hook: as
             :func:`hsjax.jobs.run_job` (``hsjax run --resume OUT`` continues a scan).
+            ``chunk_hook(job)`` runs in the worker thread of the job's system when grouped.
         positions: optional starts per system (see :func:`padded_ensemble`).
+        layout: ``"auto"`` (default), ``"padded"`` or ``"grouped"``.
+        workers: grouped layout: systems run at once in host threads (default the CPU count,
+            at most the number of systems; 1 runs them in turn in the calling thread).
 
     Example:
         >>> result = size_scan([(20, 0.5), (40, 0.3)], (1.5, 1.5, 3.0), replicas=1,
@@ -245,9 +400,25 @@ def size_scan(systems=THESIS_SIZES, box=(3.0, 3.0, 5.0), *, replicas: int = 3, s
     """
     from . import jobs
 
+    layout = resolve_layout(layout)
+    workers = _check_workers(workers)
+    if not (isinstance(max_move_fraction, (int, float)) and 0 < float(max_move_fraction) <= 0.5):
+        raise ValueError(f"max_move_fraction: expected delta / d in (0, 0.5], got {max_move_fraction!r}")
+    if isinstance(trace_every, bool) or int(trace_every) < 1:
+        raise ValueError(f"trace_every: expected an integer >= 1, got {trace_every!r}")
+    if isinstance(checkpoint_every, bool) or int(checkpoint_every or 0) < 0:
+        raise ValueError(f"checkpoint_every: expected an integer >= 0, got {checkpoint_every!r}")
     specs = _protocol_specs(protocols if protocols is not None else
                             [dict(kind="pour", window=POUR_DEFAULTS["window"], tolerance=POUR_DEFAULTS["tolerance"],
                                   max_sweeps=44_000)])
+    systems = _systems(systems)
+    if layout == "grouped":
+        settings = dict(box=[float(v) for v in box], replicas=int(replicas), seed=_plain_seed(seed),
+                        temperature=float(temperature), thermal=thermal, max_move_fraction=float(max_move_fraction),
+                        dtype=dtype, strategy=strategy, trace_every=int(trace_every))
+        return _grouped_scan(systems, settings, specs, out_dir=out_dir, progress=progress,
+                             checkpoint_every=int(checkpoint_every or 0), chunk_hook=chunk_hook,
+                             positions=positions, workers=workers)
     t0 = time.perf_counter()
     ens, members, scene = padded_ensemble(systems, box, replicas=replicas, seed=seed, temperature=temperature,
                                           thermal=thermal, max_move_fraction=max_move_fraction, dtype=dtype,
@@ -256,15 +427,356 @@ def size_scan(systems=THESIS_SIZES, box=(3.0, 3.0, 5.0), *, replicas: int = 3, s
         check_protocols(scene, specs)
     except ConfigError as exc:
         raise ValueError(str(exc)) from None
-    systems = _systems(systems)
-    study = dict(kind="size_scan", systems=[list(s) for s in systems], replicas_per_system=int(replicas),
-                 members=members.tolist(), max_move_fraction=float(max_move_fraction))
+    study = dict(kind="size_scan", layout="padded", systems=[list(s) for s in systems],
+                 replicas_per_system=int(replicas), members=members.tolist(),
+                 max_move_fraction=float(max_move_fraction))
     recipe = _recipe(scene, seed, ens.size, specs, study, dict(method="random (per system)"))
     summary, job = jobs._run_job(ens, specs, recipe=recipe, out_dir=out_dir, progress=progress,
                                  trace_every=trace_every, checkpoint_every=checkpoint_every,
                                  chunk_hook=chunk_hook, init_seconds=time.perf_counter() - t0)
+    if out_dir is not None:
+        _write_table_csv(out_dir, summary["size_scan"])
     return SizeScanResult(summary=summary, systems=systems, members=members, table=summary["size_scan"],
-                          ensemble=job.ens, samples=job.samples)
+                          ensemble=job.ens, samples=job.samples, layout="padded")
+
+
+def _plain_seed(seed):
+    return int(seed) if isinstance(seed, (int, np.integer)) else str(seed)
+
+
+# ----------------------------------------------------------------------------- grouped layout
+GROUPED_STARTS = "starts.npz"
+
+
+def system_folder(index: int, n: int, replicas=None) -> str:
+    """The run folder of a grouped scan's job: ``system_00_n64`` for all of a system's replicas,
+    ``system_04_n1000_r0-1`` for replicas 0 to 1 only."""
+    name = f"system_{index:02d}_n{n}"
+    return name if replicas is None else f"{name}_r{replicas[0]}-{replicas[-1]}"
+
+
+def plan_jobs(systems, replicas: int, workers: int) -> list:
+    """Split a grouped scan into jobs: ``[(system, replica indices), ...]`` in member order.
+
+    A system whose replicas together cost more than one worker's fair share (cost ~ n R, the
+    sphere moves per sweep) is split into blocks of consecutive replicas so that no job is larger
+    than that share; otherwise its replicas stay one batched job. With the thesis's five sizes, 3
+    replicas and 2 workers, the 1000-sphere system (57 % of the moves) becomes two jobs (2 + 1
+    replicas) and each worker gets about half of the work. The split never changes a trajectory:
+    members of an ensemble never interact.
+    """
+    total = sum(n for n, _ in systems) * replicas
+    share = total / max(workers, 1)
+    plan = []
+    for s, (n, _) in enumerate(systems):
+        blocks = min(replicas, max(1, math.ceil(n * replicas / share - 1e-9))) if workers > 1 else 1
+        for part in np.array_split(np.arange(replicas), blocks):
+            plan.append((s, [int(r) for r in part]))
+    return plan
+
+
+def is_grouped_scan(run_dir) -> bool:
+    """Whether ``run_dir`` is the top folder of a size scan in the grouped layout."""
+    path = os.path.join(os.fspath(run_dir), "run.json")
+    if not os.path.isfile(path):
+        return False
+    import json
+
+    try:
+        with open(path) as handle:
+            recipe = json.load(handle)
+    except (OSError, ValueError):
+        return False
+    study = recipe.get("study") if isinstance(recipe, dict) else None
+    return isinstance(study, dict) and study.get("kind") == "size_scan" and study.get("layout") == "grouped"
+
+
+def _grouped_recipe(systems, settings, specs, plan):
+    from .config import _plain
+
+    replicas = settings["replicas"]
+    members = np.repeat(np.arange(len(systems)), replicas)
+    jobs = [dict(system=s, replicas=reps, members=[s * replicas + r for r in reps],
+                 folder=system_folder(s, systems[s][0], None if len(reps) == replicas else reps))
+            for s, reps in plan]
+    return dict(study=dict(kind="size_scan", layout="grouped", systems=[list(s) for s in systems],
+                           replicas_per_system=replicas, members=members.tolist(), jobs=jobs),
+                settings=settings, protocol=[dict(kind=p.kind, **_plain(p.options)) for p in specs])
+
+
+def _grouped_scan(systems, settings, specs, *, out_dir, progress, checkpoint_every, chunk_hook, positions,
+                  workers, plan=None, resuming=False):
+    from . import checkpoint as ckpt_lib
+    from . import jobs as jobs_lib
+
+    if workers is None:
+        workers = os.cpu_count() or 1
+    if plan is None:
+        plan = plan_jobs(systems, settings["replicas"], workers)
+    recipe = _grouped_recipe(systems, settings, specs, plan)
+    job_specs = recipe["study"]["jobs"]
+    workers = max(1, min(workers, len(job_specs)))
+    if out_dir is not None and not resuming:
+        io_lib.ensure_writable_dir(out_dir)
+        # any run's checkpoints (this folder's or a job folder's, whatever jobs that run had)
+        for folder in [out_dir] + sorted(os.path.join(out_dir, f) for f in os.listdir(out_dir)):
+            if os.path.isdir(folder) and ckpt_lib.Checkpointer(
+                    os.path.join(folder, jobs_lib.CHECKPOINT_FOLDER)).steps():
+                raise ckpt_lib.CheckpointError(
+                    f"--out: {out_dir!r} already holds checkpoints of a run ({folder}); continue it with "
+                    f"--resume {out_dir} or choose another output folder")
+    t0 = time.perf_counter()
+    groups = grouped_ensembles(systems, settings["box"], replicas=settings["replicas"], seed=settings["seed"],
+                               temperature=settings["temperature"], thermal=settings["thermal"],
+                               max_move_fraction=settings["max_move_fraction"], dtype=settings["dtype"],
+                               strategy=settings["strategy"], positions=positions)
+    init_seconds = time.perf_counter() - t0
+    for s, (ens, _) in enumerate(groups):
+        try:
+            check_protocols(ens.scene, specs)
+        except ConfigError as exc:
+            raise ValueError(f"systems[{s}]: {exc}") from None
+    if out_dir is not None and not resuming:
+        io_lib.write_json(os.path.join(out_dir, "run.json"), dict(recipe, checkpoint_every=checkpoint_every))
+        io_lib.write_npz(os.path.join(out_dir, GROUPED_STARTS),
+                         **{f"system_{s}": np.asarray(ens.state.positions) for s, (ens, _) in enumerate(groups)})
+    stop = threading.Event()
+    total = sum(n for n, _ in systems) * settings["replicas"]
+
+    def run_job(index):
+        spec = job_specs[index]
+        s = spec["system"]
+        n, d = systems[s]
+        ens = groups[s][0] if len(spec["replicas"]) == settings["replicas"] else \
+            run_lib.select_members(groups[s][0], spec["replicas"])
+        sub = None if out_dir is None else os.path.join(out_dir, spec["folder"])
+
+        def hook(job):
+            if chunk_hook is not None:
+                chunk_hook(job)
+            if stop.is_set():  # another job failed, or the main thread was interrupted
+                raise KeyboardInterrupt
+
+        job_study = dict(kind="size_scan_job", system=s, n=n, diameter=d, members=spec["members"])
+        with run_lib.progress_label(f"N={n} "):
+            if resuming and sub is not None and ckpt_lib.Checkpointer(
+                    os.path.join(sub, jobs_lib.CHECKPOINT_FOLDER)).steps():
+                return jobs_lib._resume_job(sub, progress=progress, chunk_hook=hook,
+                                            checkpoint_every=checkpoint_every)
+            job_recipe = _recipe(ens.scene, settings["seed"], ens.size, specs, job_study,
+                                 dict(method="random (per system)"))
+            return jobs_lib._run_job(ens, specs, recipe=job_recipe, out_dir=sub, progress=progress,
+                                     trace_every=settings["trace_every"], checkpoint_every=checkpoint_every,
+                                     chunk_hook=hook, init_seconds=init_seconds * n * ens.size / total)
+
+    # the largest jobs first, so that the pool's last jobs are short ones
+    order = sorted(range(len(job_specs)),
+                   key=lambda j: -systems[job_specs[j]["system"]][0] * len(job_specs[j]["replicas"]))
+    t0 = time.perf_counter()
+    outcomes = [None] * len(job_specs)
+    if workers == 1:
+        for j in order:
+            outcomes[j] = run_job(j)
+    else:
+        with concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="hsjax-scan") as pool:
+            futures = {pool.submit(run_job, j): j for j in order}
+            try:
+                done, _ = concurrent.futures.wait(futures, return_when=concurrent.futures.FIRST_EXCEPTION)
+                if any(f.exception() is not None for f in done):
+                    stop.set()
+                concurrent.futures.wait(futures)
+            except KeyboardInterrupt:
+                stop.set()  # every running job saves its checkpoint at its next chunk and stops
+                concurrent.futures.wait(futures)
+                raise
+            failures = [f.exception() for f in futures if f.exception() is not None]
+            if failures:
+                real = [e for e in failures if not isinstance(e, KeyboardInterrupt)]
+                raise (real or failures)[0]
+            for future, j in futures.items():
+                outcomes[j] = future.result()
+    wall = time.perf_counter() - t0
+    summaries = [o[0] for o in outcomes]
+    runs = [o[1] for o in outcomes]
+    summary = _merge_summaries(systems, settings, recipe, summaries, wall, workers)
+    result = SizeScanResult(
+        summary=summary, systems=systems, members=np.asarray(recipe["study"]["members"]),
+        table=summary["size_scan"], layout="grouped", samples=[r.samples for r in runs],
+        jobs=[ScanJob(system=spec["system"], members=np.asarray(spec["members"]), folder=spec["folder"],
+                      ensemble=r.ens) for spec, r in zip(job_specs, runs)])
+    if out_dir is not None:
+        _write_grouped_outputs(out_dir, result, runs, specs)
+    return result
+
+
+# per-member lists in a job summary's protocol results (concatenated in member order when merged)
+_MEMBER_FIELDS = {"passes", "converged", "amplitude", "stalled", "initial_bulk_packing_fraction",
+                  "schedule_of_member", "final_temperature", "energy", "lifted_energy", "bulk_packing_fraction"}
+
+
+def _merge_results(results, sizes):
+    """Merge one protocol's results of several jobs: per-member fields are concatenated, equal
+    fields kept, and fields that differ between jobs become ``{"per_job": [...]}``."""
+    merged = {}
+    for key in results[0]:
+        values = [r.get(key) for r in results]
+        if key in _MEMBER_FIELDS and all(isinstance(v, list) and len(v) == m for v, m in zip(values, sizes)):
+            merged[key] = [x for v in values for x in v]
+        elif key == "records" and len({len(v) for v in values}) == 1:
+            merged[key] = [_merge_results(list(recs), sizes) for recs in zip(*values)]
+        elif all(v == values[0] for v in values):
+            merged[key] = values[0]
+        else:
+            merged[key] = dict(per_job=values)
+    return merged
+
+
+def _merge_summaries(systems, settings, recipe, summaries, wall, workers) -> dict:
+    from . import __version__
+
+    sizes = [s["replicas"] for s in summaries]
+    per_member = {}
+    for key in ("mean_height", "bulk_packing_fraction", "overlaps", "outside"):
+        values = []
+        for s, m in zip(summaries, sizes):
+            v = s.get(key)
+            values += list(v) if isinstance(v, list) else [None] * m
+        per_member[key] = values
+    trials = int(sum(s["trial_moves"] for s in summaries))
+    job_specs = recipe["study"]["jobs"]
+    scenes = {}
+    for spec, s in zip(job_specs, summaries):
+        scenes.setdefault(spec["system"], s["scene"])
+    summary = dict(
+        hsjax_version=__version__,
+        study=dict(recipe["study"], workers=int(workers)),
+        settings=settings,
+        seed=settings["seed"],
+        replicas=int(sum(sizes)),
+        scenes=[scenes[k] for k in sorted(scenes)],
+        init=dict(method="random (per system)", seconds=float(sum(s["init"]["seconds"] for s in summaries))),
+        protocols=[_merge_results([s["protocols"][i] for s in summaries], sizes)
+                   for i in range(len(summaries[0]["protocols"]))],
+        sweeps=max(s["sweeps"] for s in summaries),
+        jobs=[dict(folder=spec["folder"], system=spec["system"], members=spec["members"], sweeps=s["sweeps"],
+                   wall_time_s=s["wall_time_s"], trial_moves=s["trial_moves"])
+              for spec, s in zip(job_specs, summaries)],
+        wall_time_s=wall,
+        trial_moves=trials,
+        trial_moves_per_second=trials / wall if wall > 0 else None,
+        machine=summaries[0]["machine"],
+        **per_member,
+    )
+    notes = [f"N = {systems[spec['system']][0]}: {s['bulk_packing_fraction_note']}"
+             for spec, s in zip(job_specs, summaries) if s.get("bulk_packing_fraction_note")]
+    if notes:
+        summary["bulk_packing_fraction_note"] = "; ".join(dict.fromkeys(notes))
+    summary["size_scan"] = size_scan_table(summary, systems, recipe["study"]["members"])
+    return summary
+
+
+def _write_table_csv(out_dir, table):
+    rows = []
+    for row in table:
+        st = row["bulk_packing_fraction"]
+        passes = row.get("passes")
+        rows.append([row["n"], f"{row['diameter']:.6g}", st["count"], f"{st['mean']:.6g}", f"{st['std']:.6g}",
+                     f"{st['sem']:.6g}", "" if passes is None else " ".join(str(p) for p in passes)])
+    io_lib.write_csv(os.path.join(out_dir, "size_scan.csv"),
+                     ["n", "diameter", "members", "bulk_packing_fraction_mean", "bulk_packing_fraction_std",
+                      "bulk_packing_fraction_sem", "passes"], rows)
+
+
+def _write_grouped_outputs(out_dir, result, runs, specs):
+    """Top-level outputs of a grouped scan in the padded layout's format (members padded to N_max
+    with an ``active`` mask), so readers of ``final.*`` need not know the layout."""
+    from . import protocols as protocols_lib
+    from . import trajectory
+    from .jobs import _atomic
+
+    n_max = max(n for n, _ in result.systems)
+    batch = len(result.members)
+    box = result.box
+    positions = np.zeros((batch, n_max, 3))
+    diameters = np.zeros((batch, n_max))
+    masses = np.zeros((batch, n_max))
+    active = np.zeros((batch, n_max), bool)
+    energies, sweeps = np.zeros(batch), np.zeros(batch, np.int64)
+    park = {}
+    for job, run in zip(result.jobs, runs):
+        ens = job.ensemble
+        n = result.systems[job.system][0]
+        rows = job.members
+        positions[rows, :n] = np.asarray(ens.state.positions, np.float64)
+        positions[rows, n:] = park.setdefault(n, park_positions(box, n_max - n))
+        diameters[rows, :n] = np.asarray(ens.diameters, np.float64)
+        masses[rows, :n] = np.asarray(ens.weights, np.float64) * float(ens.scene.reference_diameter)
+        active[rows, :n] = True
+        energies[rows] = protocols_lib.member_energies(ens)
+        sweeps[rows] = run.done
+    scene = result.jobs[0].ensemble.scene
+    final = positions.astype(np.asarray(result.jobs[0].ensemble.state.positions).dtype)
+    io_lib.write_npz(os.path.join(out_dir, "final.npz"), positions=final,
+                     diameters=np.array([d for _, d in result.systems]), box=box,
+                     periodic=np.asarray(scene.periodic), active=active, member_diameters=diameters,
+                     members=np.asarray(result.members))
+    members = np.arange(batch)
+    _atomic(os.path.join(out_dir, "final.gsd"), lambda p: trajectory.write_gsd(
+        p, final, diameters, box, active=active, masses=masses, sweeps=sweeps, members=members, energies=energies))
+    _atomic(os.path.join(out_dir, "final.xyz"), lambda p: trajectory.write_xyz(
+        p, final, diameters, box, periodic=scene.periodic, active=active, sweeps=sweeps, members=members,
+        energies=energies))
+    kinds = [p.kind for p in specs]
+    rows = []
+    for job, run in zip(result.jobs, runs):
+        for row in run.recorder.csv_rows(kinds):
+            row = list(row)
+            row[2] = int(job.members[int(row[2])])
+            rows.append(row)
+    rows.sort(key=lambda r: (int(r[0]), int(r[3]), int(r[2])))  # protocol, sweep, member
+    io_lib.write_csv(os.path.join(out_dir, "trace.csv"),
+                     ["protocol", "kind", "member", "sweep", "potential_energy", "acceptance", "z_min", "z_max"], rows)
+    _write_table_csv(out_dir, result.table)
+    io_lib.write_json(os.path.join(out_dir, "summary.json"), result.summary)
+
+
+def resume_size_scan(run_dir, *, progress: bool = True, checkpoint_every: Optional[int] = None,
+                     chunk_hook=None, workers: Optional[int] = None) -> SizeScanResult:
+    """Continue a grouped size scan: every job from its own latest checkpoint (bit-identical to an
+    uninterrupted scan); a job that had saved none starts again from its stored start. The jobs
+    are those the scan was started with, whatever ``workers`` is now.
+
+    Raises:
+        CheckpointError: ``run_dir`` is not a grouped scan, or a checkpoint is corrupt or belongs
+            to another run.
+    """
+    import json
+
+    from . import checkpoint as ckpt_lib
+
+    run_dir = os.fspath(run_dir)
+    if not is_grouped_scan(run_dir):
+        raise ckpt_lib.CheckpointError(f"--resume {run_dir!r}: not the folder of a grouped size scan")
+    where = f"--resume {run_dir!r}"
+    try:
+        with open(os.path.join(run_dir, "run.json")) as handle:
+            recipe = json.load(handle)
+        systems = [(int(n), float(d)) for n, d in recipe["study"]["systems"]]
+        settings = dict(recipe["settings"])
+        plan = [(int(job["system"]), [int(r) for r in job["replicas"]]) for job in recipe["study"]["jobs"]]
+        specs = _protocol_specs(recipe["protocol"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ckpt_lib.CheckpointError(f"{where}: run.json is not a complete grouped scan recipe ({exc})") \
+            from None
+    try:
+        with np.load(os.path.join(run_dir, GROUPED_STARTS)) as data:
+            starts = [np.asarray(data[f"system_{s}"], np.float64) for s in range(len(systems))]
+    except (OSError, KeyError, ValueError) as exc:
+        raise ckpt_lib.CheckpointError(f"{where}: {GROUPED_STARTS} is missing or corrupt ({exc})") from None
+    every = int(recipe.get("checkpoint_every", 0)) if checkpoint_every is None else int(checkpoint_every)
+    return _grouped_scan(systems, settings, specs, out_dir=run_dir, progress=progress, checkpoint_every=every,
+                         chunk_hook=chunk_hook, positions=starts, workers=_check_workers(workers), plan=plan,
+                         resuming=True)
 
 
 def size_scan_table(summary, systems, members) -> list:

@@ -21,7 +21,7 @@ EQUILIBRATE, SWEEPS, EVERY = 300, 1500, 50
 
 @pytest.fixture(scope="module")
 def scan():
-    return studies.size_scan(SYSTEMS, BOX, replicas=1, seed=9, temperature=T_STAR, thermal=True,
+    return studies.size_scan(SYSTEMS, BOX, replicas=1, seed=9, temperature=T_STAR, thermal=True, layout="padded",
                              protocols=[dict(kind="sample", sweeps=SWEEPS, equilibrate=EQUILIBRATE, every=EVERY)])
 
 

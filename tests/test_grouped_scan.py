@@ -1,0 +1,190 @@
+"""Size scans in the grouped layout: one unpadded ensemble per system, the systems' jobs run side
+by side in host threads, outputs merged (hsjax.studies, layout="grouped").
+
+Three small athermal systems under gravity in one box, two replicas each, a short pour in chunks
+of 50 sweeps; each distinct system compiles its own program once for the module. The 60-sphere
+system holds more than half of the moves, so with two workers it is split into two one-replica
+jobs (studies.plan_jobs); with one worker it is not.
+"""
+
+import json
+import os
+
+import gsd.hoomd
+import numpy as np
+import pytest
+
+from hsjax import initial, jobs, protocols, rng, run, studies, trajectory
+from hsjax.checkpoint import CheckpointError
+from hsjax.cli import main
+from hsjax.scene import Scene
+
+BOX = (1.5, 1.5, 3.0)
+SYSTEMS = [(20, 0.5), (60, 0.25), (30, 0.4)]
+REPLICAS, SEED = 2, 3
+POUR = dict(kind="pour", window=50, tolerance=1e-3, max_sweeps=300, chunk=50)
+
+
+def _scan(**kw):
+    kw = dict(dict(replicas=REPLICAS, seed=SEED, protocols=[POUR], layout="grouped"), **kw)
+    return studies.size_scan(SYSTEMS, BOX, **kw)
+
+
+@pytest.fixture(scope="module")
+def grouped(tmp_path_factory):
+    out = tmp_path_factory.mktemp("grouped") / "scan"
+    return _scan(out_dir=str(out), checkpoint_every=100, workers=2), out
+
+
+def test_grouped_member_is_its_system_run_alone(grouped):
+    """Member b of system s: the scene (n_s, d_s) alone, started from insertion key b, with the
+    scan's order key and member key b, reproduces the scan bit for bit (positions and passes)."""
+    result, _ = grouped
+    order_key, member_keys, init_keys = rng.ensemble_keys(SEED, len(SYSTEMS) * REPLICAS)
+    for s, (n, d) in enumerate(SYSTEMS):
+        scene = Scene.create(n, BOX, d, max_move=d / 6)
+        for r, b in enumerate(result.system_members(s)):
+            start = initial.random_insertion(scene, init_keys[b])
+            alone = run.make_ensemble(scene, start[None], order_key=order_key, member_keys=member_keys[b:b + 1])
+            poured = protocols.pour(alone, window=50, tolerance=1e-3, max_sweeps=300, chunk=50)
+            assert np.array_equal(np.asarray(poured.run.ensemble.state.positions)[0], result.final_positions(s)[r])
+            assert int(poured.passes[0]) == result.table[s]["passes"][r]
+    assert result.ensemble is None
+    assert [(j.system, j.members.tolist()) for j in result.jobs] == [(0, [0, 1]), (1, [2]), (1, [3]), (2, [4, 5])]
+    assert [j.ensemble.scene.num_spheres for j in result.jobs] == [20, 60, 60, 30]
+    assert all(j.ensemble.scene.monodisperse for j in result.jobs)  # no per-sphere diameter table
+
+
+def test_threads_do_not_change_the_result(grouped):
+    result, _ = grouped
+    serial = _scan(workers=1)
+    for s in range(len(SYSTEMS)):
+        assert np.array_equal(serial.final_positions(s), result.final_positions(s))
+    assert json.dumps(serial.table) == json.dumps(result.table)  # (NaN-safe: these beds have no bulk)
+    assert result.summary["study"]["workers"] == 2 and serial.summary["study"]["workers"] == 1
+    assert len(serial.jobs) == len(SYSTEMS) and len(result.jobs) == len(SYSTEMS) + 1  # the split changed nothing
+
+
+def test_plan_jobs_balances_the_thesis_scan():
+    plan = studies.plan_jobs(studies.THESIS_SIZES, 3, 2)
+    assert plan == [(0, [0, 1, 2]), (1, [0, 1, 2]), (2, [0, 1, 2]), (3, [0, 1, 2]), (4, [0, 1]), (4, [2])]
+    cost = [studies.THESIS_SIZES[s][0] * len(r) for s, r in plan]
+    assert max(cost) <= sum(cost) / 2  # no job larger than one worker's share
+    assert studies.plan_jobs(studies.THESIS_SIZES, 3, 1) == [(s, [0, 1, 2]) for s in range(5)]
+    assert studies.plan_jobs(studies.THESIS_SIZES, 1, 2) == [(s, [0]) for s in range(5)]
+
+
+def test_grouped_and_padded_members_start_alike():
+    """Both layouts give member b the same insertion key: the same start (the padded member's
+    active slots hold the grouped member's spheres)."""
+    padded, members, _ = studies.padded_ensemble(SYSTEMS, BOX, replicas=REPLICAS, seed=SEED)
+    groups = studies.grouped_ensembles(SYSTEMS, BOX, replicas=REPLICAS, seed=SEED)
+    pos = np.asarray(padded.state.positions)
+    for s, (ens, glob) in enumerate(groups):
+        assert members[glob].tolist() == [s] * REPLICAS
+        assert np.array_equal(pos[glob][:, :SYSTEMS[s][0]], np.asarray(ens.state.positions))
+        assert np.array_equal(rng.key_to_data(padded.member_keys)[glob], rng.key_to_data(ens.member_keys))
+
+
+def test_grouped_outputs_merge_the_systems(grouped):
+    result, out = grouped
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["study"]["layout"] == "grouped" and summary["replicas"] == len(SYSTEMS) * REPLICAS
+    assert summary["overlaps"] == [0] * 6 and summary["outside"] == [0] * 6
+    pour = summary["protocols"][0]
+    assert pour["passes"] == [p for row in result.table for p in row["passes"]]
+    assert [row["n"] for row in summary["size_scan"]] == [20, 60, 30]
+    assert summary["trial_moves"] == sum(SYSTEMS[j["system"]][0] * len(j["members"]) * j["sweeps"]
+                                         for j in summary["jobs"])
+    final = np.load(out / "final.npz")
+    assert final["positions"].shape == (6, 60, 3) and final["active"].sum(1).tolist() == [20, 20, 60, 60, 30, 30]
+    for s, (n, d) in enumerate(SYSTEMS):
+        rows = result.system_members(s)
+        assert np.array_equal(final["positions"][rows][:, :n], result.final_positions(s).astype(np.float32))
+        assert np.allclose(final["member_diameters"][rows][:, :n], d)
+    assert [j.folder for j in result.jobs] == ["system_00_n20", "system_01_n60_r0-0", "system_01_n60_r1-1",
+                                               "system_02_n30"]
+    for job in result.jobs:
+        sub = out / job.folder
+        n = SYSTEMS[job.system][0]
+        assert np.array_equal(np.load(sub / "final.npz")["positions"], final["positions"][job.members][:, :n])
+        assert (sub / "checkpoints").is_dir() and (sub / "trace.csv").is_file()
+    with gsd.hoomd.open(str(out / "final.gsd"), "r") as traj:  # the gsd package's own reader
+        assert [frame.particles.N for frame in traj] == [20, 20, 60, 60, 30, 30]
+    frames = trajectory.read_gsd(out / "final.gsd")
+    for b, frame in enumerate(frames):
+        n = final["active"][b].sum()
+        assert np.allclose(frame["positions"], final["positions"][b, :n], atol=1e-5)
+        assert np.allclose(frame["diameters"], final["member_diameters"][b, :n])
+    rows = [line.split(",") for line in (out / "trace.csv").read_text().splitlines()[1:]]
+    assert sorted({int(r[2]) for r in rows}) == list(range(6))
+    table = (out / "size_scan.csv").read_text().splitlines()
+    assert table[0].startswith("n,diameter,members") and len(table) == 4
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_interrupted_grouped_scan_resumes_bit_identically(tmp_path, grouped, workers):
+    """Ctrl-C inside one system (after its second chunk) stops the scan with a checkpoint in
+    every system that had started (workers = 2 stops the other through the shared event); systems
+    that never started run from their stored start. The resumed scan equals the uninterrupted one."""
+    reference, _ = grouped
+    out = tmp_path / "scan"
+    chunks = {}
+
+    def interrupt(job):
+        chunks[job.out_dir] = chunks.get(job.out_dir, 0) + 1
+        if job.ens.scene.num_spheres == 60 and chunks[job.out_dir] == 2 and "stopped" not in chunks:
+            chunks["stopped"] = job.out_dir
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        _scan(out_dir=str(out), checkpoint_every=50, workers=workers, chunk_hook=interrupt)
+    assert os.path.isdir(os.path.join(chunks["stopped"], "checkpoints")) and not (out / "summary.json").exists()
+    started = [folder for folder in chunks if folder != "stopped"]
+    assert all(os.path.isdir(os.path.join(folder, "checkpoints")) for folder in started)
+    if workers == 1:  # the largest system runs first; the others never started
+        assert not (out / studies.system_folder(0, 20) / "checkpoints").exists()
+    else:  # the other worker ran jobs too (finished, or stopped through the shared event)
+        assert len(started) >= 2
+    with pytest.raises(CheckpointError, match="already holds checkpoints"):
+        _scan(out_dir=str(out), checkpoint_every=50)
+    assert main(["run", "--resume", str(out), "--no-progress", "--json"]) == 0
+    final = np.load(out / "final.npz")
+    for s, (n, _) in enumerate(SYSTEMS):
+        rows = reference.system_members(s)
+        assert np.array_equal(final["positions"][rows][:, :n], reference.final_positions(s).astype(np.float32))
+    resumed = json.loads((out / "summary.json").read_text())
+    assert json.dumps(resumed["size_scan"]) == json.dumps(reference.summary["size_scan"])
+
+
+def test_grouped_scan_validation(tmp_path):
+    with pytest.raises(ValueError, match="layout"):
+        _scan(layout="tiled")
+    with pytest.raises(ValueError, match="workers"):
+        _scan(workers=0)
+    with pytest.raises(ValueError, match="max_move_fraction.*0.5"):
+        _scan(max_move_fraction=0.7)
+    with pytest.raises(ValueError, match="systems\\[1\\]"):
+        studies.size_scan([(20, 0.5), (0, 0.3)], BOX, layout="grouped")
+    with pytest.raises(CheckpointError, match="grouped size scan"):
+        studies.resume_size_scan(tmp_path)
+    with pytest.raises(CheckpointError, match="no scene file"):
+        grouped_dir = tmp_path / "g"
+        grouped_dir.mkdir()
+        (grouped_dir / "run.json").write_text(json.dumps(dict(study=dict(kind="size_scan", layout="grouped"))))
+        jobs.resume(grouped_dir, replicas=2)
+
+
+def test_scan_command_grouped(tmp_path, capsys):
+    out = tmp_path / "cli"
+    argv = ["scan", "--systems", "20:0.5,60:0.25", "--box", *map(str, BOX), "--replicas", "1", "--seed", "4",
+            "--layout", "grouped", "--workers", "2", "--window", "50", "--max-sweeps", "100",
+            "--out", str(out), "--json", "--no-progress"]
+    assert main(argv) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["study"]["layout"] == "grouped" and [r["n"] for r in summary["size_scan"]] == [20, 60]
+    assert (out / studies.system_folder(1, 60) / "final.gsd").is_file()
+    with pytest.raises(SystemExit):
+        main(["scan", "--layout", "tiled"])
+    with pytest.raises(SystemExit):
+        main(["scan", "--workers", "0"])
