@@ -30,6 +30,7 @@ import argparse
 import json
 import os
 import platform
+import sys
 import time
 
 import jax
@@ -79,34 +80,24 @@ def bench_pour_and_shake(args):
     return out
 
 
-def _compare(batch_fn, single_fns, members, trial_moves, fresh=False):
-    """Time a batched call and the same members one by one (after compiled warm-ups).
-
-    ``fresh``: empty JAX's compilation caches first, so that the "incl. compile" figures do not
-    profit from programs an earlier comparison compiled."""
-    if fresh:
-        jax.clear_caches()
+def _compare(batch_fn, single_fns, members, trial_moves):
+    """Time a batched call and the same members one by one (after compiled warm-ups)."""
     t0 = time.perf_counter()
     batch_fn(warm=True)
     batch_compile = time.perf_counter() - t0
     _, batch_s = _timed(lambda: batch_fn(warm=False))
     single_s, single_compile = 0.0, 0.0
-    if fresh:
-        jax.clear_caches()
     for fn in single_fns:
         t0 = time.perf_counter()
         fn(warm=True)
         single_compile += time.perf_counter() - t0
         _, dt = _timed(lambda: fn(warm=False))
         single_s += dt
-    out = dict(members=members, batch_s=batch_s, batch_trial_moves_per_s=trial_moves / batch_s,
-               batch_incl_compile_s=batch_s + batch_compile)
-    if single_fns:
-        out.update(one_by_one_s=single_s, speedup=single_s / batch_s,
-                   one_by_one_trial_moves_per_s=trial_moves / single_s,
-                   one_by_one_incl_compile_s=single_s + single_compile,
-                   speedup_incl_compile=(single_s + single_compile) / (batch_s + batch_compile))
-    return out
+    return dict(members=members, batch_s=batch_s, one_by_one_s=single_s, speedup=single_s / batch_s,
+                batch_trial_moves_per_s=trial_moves / batch_s, one_by_one_trial_moves_per_s=trial_moves / single_s,
+                batch_incl_compile_s=batch_s + batch_compile,
+                one_by_one_incl_compile_s=single_s + single_compile,
+                speedup_incl_compile=(single_s + single_compile) / (batch_s + batch_compile))
 
 
 def bench_schedule_sweep(args):
@@ -144,39 +135,51 @@ def bench_schedule_sweep(args):
     return result
 
 
-def _scan_phase(systems, box, replicas, starts, sweeps, fresh):
-    """One phase of :func:`bench_size_scan`: both layouts and one by one from ``starts``."""
+def _scan_phase(systems, box, replicas, starts, sweeps, repeats):
+    """One phase of :func:`bench_size_scan`: both layouts and one by one from ``starts``.
 
-    def protocol():
-        return [dict(kind="sample", equilibrate=sweeps, sweeps=100, every=100)]
+    Each approach: JAX's caches emptied, a first call (compiles, and is the "incl. compile"
+    figure). Then ``repeats`` interleaved rounds of timed calls, one per approach per round; the
+    median is reported."""
+    protocol = [dict(kind="sample", equilibrate=sweeps, sweeps=100, every=100)]
 
     def scan(layout, workers=None):
-        def fn(warm):
-            return studies.size_scan(systems, box, replicas=replicas, seed=2, positions=starts, layout=layout,
-                                     workers=workers, protocols=protocol())
-        return fn
+        return lambda: studies.size_scan(systems, box, replicas=replicas, seed=2, positions=starts, layout=layout,
+                                         workers=workers, protocols=protocol)
 
-    singles = []
-    for s, system in enumerate(systems):
-        for r in range(replicas):
-            def fn(warm, system=system, start=starts[s][r:r + 1], seed=10 * s + r):
-                return studies.size_scan([system], box, replicas=1, seed=seed, positions=[start],
-                                         layout="grouped", workers=1, protocols=protocol())
-            singles.append(fn)
+    def one_by_one():
+        for s, system in enumerate(systems):
+            for r in range(replicas):
+                studies.size_scan([system], box, replicas=1, seed=10 * s + r, positions=[starts[s][r:r + 1]],
+                                  layout="grouped", workers=1, protocols=protocol)
+
     real = sum(n for n, _ in systems) * replicas
-    out = dict(sweeps=sweeps + 100)
-    for label, batch in (("padded", scan("padded")), ("grouped", scan("grouped")),
-                         ("grouped_1_worker", scan("grouped", workers=1))):
-        out[label] = _compare(batch, singles if label == "padded" else [], len(systems) * replicas,
-                              real * (sweeps + 100), fresh=fresh)
+    trial_moves = real * (sweeps + 100)
+    out = dict(sweeps=sweeps + 100, repeats=repeats)
+    approaches = (("one_by_one", one_by_one), ("padded", scan("padded")), ("grouped", scan("grouped")),
+                  ("grouped_1_worker", scan("grouped", workers=1)))
+    first = {}
+    for label, fn in approaches:
+        jax.clear_caches()
+        first[label] = _timed(fn)[1]
+    jax.clear_caches()
+    for _, fn in approaches:  # compile everything again (untimed) for the interleaved rounds
+        fn()
+    # Interleaved rounds: this machine's speed drifts by tens of percent over minutes, so every
+    # round times every approach once, and the medians compare calls made close together.
+    times = {label: [] for label, _ in approaches}
+    for _ in range(repeats):
+        for label, fn in approaches:
+            times[label].append(_timed(fn)[1])
+    for label, _ in approaches:
+        t = times[label]
+        out[label] = dict(first_call_s=first[label], median_s=float(np.median(t)), min_s=min(t), times_s=t,
+                          trial_moves_per_s=trial_moves / float(np.median(t)))
         print(label, json.dumps(out[label]), flush=True)
-    one_by_one = out["padded"]
-    for label in ("grouped", "grouped_1_worker"):  # one by one was timed once, alongside padded
-        row = out[label]
-        for key in ("one_by_one_s", "one_by_one_trial_moves_per_s", "one_by_one_incl_compile_s"):
-            row[key] = one_by_one[key]
-        row["speedup"] = row["one_by_one_s"] / row["batch_s"]
-        row["speedup_incl_compile"] = row["one_by_one_incl_compile_s"] / row["batch_incl_compile_s"]
+    base = out["one_by_one"]
+    for label in ("padded", "grouped", "grouped_1_worker"):
+        out[label]["speedup"] = base["median_s"] / out[label]["median_s"]
+        out[label]["speedup_incl_compile"] = base["first_call_s"] / out[label]["first_call_s"]
     return out
 
 
@@ -194,11 +197,11 @@ def bench_size_scan(args):
       passes (tens of thousands).
 
     Each run is ``equilibrate`` sweeps plus one 100-sweep sample chunk, in chunks of 100, from the
-    same starts (passed as ``positions``). Each call is made twice and the second is timed: a
-    compacting bed outgrows its first neighbour-list capacity, and the reallocated shapes compile
-    during the first call, so a shorter warm-up would leave compilation inside the timed call.
-    The "incl. compile" figures are the first calls; in the settled phase JAX's caches are emptied
-    before each approach, so that none profits from another's compiled programs."""
+    same starts (passed as ``positions``). The first call of each approach is not timed for the
+    throughput: a compacting bed outgrows its first neighbour-list capacity, and the reallocated
+    shapes compile during the first call, so a shorter warm-up would leave compilation inside
+    the timed calls; it is the "incl. compile" figure, with JAX's caches emptied before it, so that
+    no approach profits from another's compiled programs."""
     replicas = args.scan_replicas
     systems = list(studies.THESIS_SIZES)
     box = (3.0, 3.0, 5.0)
@@ -209,7 +212,7 @@ def bench_size_scan(args):
                padded_slot_fraction=1 - real / (len(systems) * replicas * 1000), cpu_count=os.cpu_count(),
                note="one by one = each member its own one-member size_scan of its system; batch = one "
                     "size_scan call; every approach from the same starts")
-    out["falling"] = _scan_phase(systems, box, replicas, inserted, args.scan_fall_sweeps, fresh=False)
+    out["falling"] = _scan_phase(systems, box, replicas, inserted, args.scan_fall_sweeps, args.scan_repeats)
     t0 = time.perf_counter()
     settle = studies.size_scan(systems, box, replicas=replicas, seed=2, positions=inserted, layout="grouped",
                                protocols=[dict(kind="pour", window=500, tolerance=1e-3, max_sweeps=args.scan_settle,
@@ -217,7 +220,7 @@ def bench_size_scan(args):
     settled = [settle.final_positions(s) for s in range(len(systems))]
     out["settle"] = dict(sweeps=args.scan_settle, wall_s=time.perf_counter() - t0,
                          bulk_packing_fraction=[row["bulk_packing_fraction"]["mean"] for row in settle.table])
-    out["settled"] = _scan_phase(systems, box, replicas, settled, args.scan_sweeps, fresh=True)
+    out["settled"] = _scan_phase(systems, box, replicas, settled, args.scan_sweeps, args.scan_repeats)
     return out
 
 
@@ -236,21 +239,36 @@ def main():
     parser.add_argument("--scan-settle", type=int, default=None, help="pour before the settled phase "
                         "(1,000; 4,000)")
     parser.add_argument("--scan-replicas", type=int, default=None, help="members per system (1; 3)")
+    parser.add_argument("--scan-repeats", type=int, default=None, help="timed calls per approach (2; 3)")
+    parser.add_argument("--parts", default="pour,schedule,scan",
+                        help="comma-separated parts to run (pour = pour and shake, schedule, scan); with "
+                             "--json, the parts not run keep their figures from the existing file")
     args = parser.parse_args()
+    parts = set(args.parts.split(","))
+    if not parts or parts - {"pour", "schedule", "scan"}:
+        parser.error(f"--parts: expected some of pour, schedule, scan, got {args.parts!r}")
     defaults = dict(pour_cap=(5000, 100_000), cycle_cap=(500, 40_000), anneal_sweeps=(2000, 68_000),
                     scan_sweeps=(300, 2000), scan_fall_sweeps=(200, 1000), scan_settle=(1000, 4000),
-                    scan_replicas=(1, 3))
+                    scan_replicas=(1, 3), scan_repeats=(2, 3))
     for name, (quick, full) in defaults.items():
         if getattr(args, name) is None:
             setattr(args, name, quick if args.reduced else full)
-    figures = dict(machine=dict(platform=platform.platform(), cpu_count=os.cpu_count(),
+    figures = {}
+    if args.json and os.path.isfile(args.json) and parts != {"pour", "schedule", "scan"}:
+        with open(args.json) as handle:
+            figures = json.load(handle)
+    figures.update(machine=dict(platform=platform.platform(), cpu_count=os.cpu_count(),
                                 backend=jax.default_backend(), jax=jax.__version__),
                    mode="reduced" if args.reduced else "full")
-    figures.update(bench_pour_and_shake(args))
-    print(json.dumps({k: figures[k] for k in ("pour", "shake")}), flush=True)
-    figures["schedule_sweep"] = bench_schedule_sweep(args)
-    print(json.dumps(figures["schedule_sweep"]), flush=True)
-    figures["size_scan"] = bench_size_scan(args)
+    if "pour" in parts:
+        figures.update(bench_pour_and_shake(args))
+        print(json.dumps({k: figures[k] for k in ("pour", "shake")}), flush=True)
+    if "schedule" in parts:
+        figures["schedule_sweep"] = bench_schedule_sweep(args)
+        print(json.dumps(figures["schedule_sweep"]), flush=True)
+    if "scan" in parts:
+        figures["size_scan"] = bench_size_scan(args)
+        figures["size_scan"]["command"] = " ".join(["python3", "experiments/bench_protocols.py"] + sys.argv[1:])
     text = json.dumps(figures, indent=2)
     print(text)
     if args.json:

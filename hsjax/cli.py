@@ -4,7 +4,7 @@
     hsjax shake [options]                 pour, then shake it (10 cycles, lift d/6) like the thesis
     hsjax anneal [options]                the thesis's anneal (N = 64, d = 0.75, staged T*), or a
                                           batch of schedules: --schedules S1 S2 ... --replicas R
-    hsjax scan [options]                  the thesis's system-size study in one batched ensemble
+    hsjax scan [options]                  the thesis's system-size study in one call (--layout padded|grouped)
     hsjax run SCENE.toml --out DIR        run any scene file (see hsjax.config)
     hsjax run --resume DIR                continue a checkpointed run (any of the above)
     hsjax analyze DIR                     analyse a run folder (see hsjax.analysis)

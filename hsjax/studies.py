@@ -10,11 +10,12 @@ runs in one call, in one of two layouts (``layout=``):
   compiled program, and their outputs are merged into one summary and one ``final.*`` set.
 * ``"auto"`` (default): grouped on a CPU backend, padded on an accelerator.
 
-Why two: a CPU executes every slot of a padded sweep, so with the thesis's sizes (65 % of the
-slots padding) one padded call costs about twice the members run one by one
-(``experiments/bench_protocols.py``), while the grouped layout runs no padding and keeps both
-cores busy. An accelerator runs the members of one program in parallel, which is what padding
-pays for. Both layouts give every member the same start (the same insertion key) and the same
+Why two: a CPU executes every slot of a padded sweep. With the thesis's sizes (65 % of the
+slots padding, 3 replicas), one padded call took 1.6-1.9x as long as the 15 members run one by
+one on the project's 2-core CPU. The grouped call took 0.65-0.70x as long
+(``experiments/bench_protocols.py``): it runs no padding, batches each system's replicas and
+keeps both cores busy. An accelerator runs the members of one program in parallel, which is
+what padding pays for. Both layouts give every member the same start (the same insertion key) and the same
 member key; they differ in the sequential visiting order (a permutation of N_max slots against
 one of the system's own n), so they agree in distribution, not bit for bit. A grouped member is
 bit-identical to its system run alone with the same keys (tested).
