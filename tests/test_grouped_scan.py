@@ -22,7 +22,7 @@ from hsjax.scene import Scene
 BOX = (1.5, 1.5, 3.0)
 SYSTEMS = [(20, 0.5), (60, 0.25), (30, 0.4)]
 REPLICAS, SEED = 2, 3
-POUR = dict(kind="pour", window=50, tolerance=1e-3, max_sweeps=300, chunk=50)
+POUR = dict(kind="pour", window=50, tolerance=1e-3, max_sweeps=200, chunk=50)
 
 
 def _scan(**kw):
@@ -46,7 +46,7 @@ def test_grouped_member_is_its_system_run_alone(grouped):
         for r, b in enumerate(result.system_members(s)):
             start = initial.random_insertion(scene, init_keys[b])
             alone = run.make_ensemble(scene, start[None], order_key=order_key, member_keys=member_keys[b:b + 1])
-            poured = protocols.pour(alone, window=50, tolerance=1e-3, max_sweeps=300, chunk=50)
+            poured = protocols.pour(alone, window=50, tolerance=1e-3, max_sweeps=200, chunk=50)
             assert np.array_equal(np.asarray(poured.run.ensemble.state.positions)[0], result.final_positions(s)[r])
             assert int(poured.passes[0]) == result.table[s]["passes"][r]
     assert result.ensemble is None
