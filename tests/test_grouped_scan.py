@@ -188,3 +188,62 @@ def test_scan_command_grouped(tmp_path, capsys):
         main(["scan", "--layout", "tiled"])
     with pytest.raises(SystemExit):
         main(["scan", "--workers", "0"])
+
+
+KILL_ARGS = ["scan", "--systems", "40:0.3,150:0.2", "--box", *map(str, BOX), "--replicas", "2", "--seed", "6",
+             "--layout", "grouped", "--workers", "2", "--criterion", "thesis", "--eps", "0",
+             "--max-sweeps", "8000", "--no-progress"]  # eps 0: never converges, so 8000 sweeps per job
+KILL_EVERY = 1000
+
+
+def test_killed_grouped_scan_loses_at_most_one_interval_per_job(tmp_path):
+    """``hsjax scan --layout grouped`` killed with SIGKILL while its jobs run in two threads: every
+    job's last checkpoint is at most one interval behind the last chunk it finished, and
+    ``hsjax run --resume`` ends where an uninterrupted scan ends, bit for bit."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from hsjax import checkpoint
+
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "hsjax.cli", *KILL_ARGS, "--out", str(out),
+                             "--checkpoint-every", str(KILL_EVERY)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline, stopped = time.time() + 300, False
+        while time.time() < deadline and proc.poll() is None and not stopped:
+            for info_path in out.glob("system_*/progress.json"):
+                try:
+                    info = json.loads(info_path.read_text())
+                except (OSError, ValueError):
+                    continue
+                if info.get("checkpoint") and info["checkpoint"]["step"] >= 2:
+                    os.kill(proc.pid, signal.SIGSTOP)  # freeze it wherever it is, then kill -9
+                    stopped = True
+                    break
+            time.sleep(0.05)
+        if not stopped:
+            pytest.fail("the scan ended or stalled before it could be killed: " + proc.stderr.read().decode()[-2000:])
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL and not (out / "summary.json").exists()
+    saved = 0
+    for info_path in out.glob("system_*/progress.json"):
+        info = json.loads(info_path.read_text())  # the last chunk that job completed
+        _, meta = checkpoint.Checkpointer(info_path.parent / "checkpoints").restore()
+        assert info["sweeps"] - meta["done"] <= KILL_EVERY
+        saved += meta["done"] > 0
+    assert saved >= 1
+    assert main(["run", "--resume", str(out), "--no-progress", "--json"]) == 0
+    reference = tmp_path / "reference"
+    assert main([*KILL_ARGS, "--out", str(reference), "--json"]) == 0
+    a, b = np.load(out / "final.npz"), np.load(reference / "final.npz")
+    assert np.array_equal(a["positions"], b["positions"]) and np.array_equal(a["active"], b["active"])
+    tables = [json.dumps(json.loads((folder / "summary.json").read_text())["size_scan"]) for folder in (out, reference)]
+    assert tables[0] == tables[1]  # (as text: NaN-safe)
