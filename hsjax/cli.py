@@ -191,7 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
                       "ensemble per system, run side by side in threads; auto (default): grouped on a "
                       "CPU, padded on an accelerator")
     scan.add_argument("--workers", type=_positive_int("--workers"), default=None,
-                      help="grouped layout: systems run at once (default the CPU count)")
+                      help="grouped layout: jobs run at once in threads (default the CPU count)")
     _add_pour_args(scan, max_sweeps=44000)
     _add_outputs(scan)
 
@@ -358,17 +358,6 @@ def _run_file(args) -> dict:
                    checkpoint_every=DEFAULT_CHECKPOINT_EVERY if every is None else every)
 
 
-def _holds_checkpoints(out) -> bool:
-    """Whether a run folder (or a grouped scan's system folders) holds checkpoints."""
-    from .studies import is_grouped_scan
-
-    folders = [out]
-    if is_grouped_scan(out):
-        folders += [os.path.join(out, f) for f in sorted(os.listdir(out))
-                    if os.path.isdir(os.path.join(out, f))]
-    return any(os.path.isdir(os.path.join(f, "checkpoints")) for f in folders)
-
-
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -400,7 +389,9 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         out = getattr(args, "resume", None) or getattr(args, "out", None)
         hint = ""
-        if out and _holds_checkpoints(out):
+        from .studies import checkpointed_folders
+
+        if out and checkpointed_folders(out):  # a run's, or a grouped scan's job folders
             hint = f" (checkpoint saved; continue with: hsjax run --resume {out})"
         print("hsjax: interrupted" + hint, file=sys.stderr)
         return 130

@@ -591,7 +591,7 @@ def resume(run_dir, spec: Optional[RunSpec] = None, *, replicas: Optional[int] =
     Args:
         run_dir: the run's output folder (holding ``checkpoints/``), or the top folder of a size
             scan in the grouped layout (:func:`hsjax.studies.resume_size_scan`, which resumes
-            every system's folder).
+            every job's folder).
         spec: optional scene file; it must describe the same run (scene, seed, replicas, init,
             protocols) as the checkpoint.
         replicas: optional, checked against the checkpoint like ``spec``.

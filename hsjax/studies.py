@@ -5,9 +5,10 @@
 runs in one call, in one of two layouts (``layout=``):
 
 * ``"padded"``: *one* ensemble of every member, each padded to the largest N (below);
-* ``"grouped"``: one ensemble per system, its replicas batched, no padding; the systems' jobs run
-  side by side in a pool of host threads (``workers``, default one per CPU core), each on its own
-  compiled program, and their outputs are merged into one summary and one ``final.*`` set.
+* ``"grouped"``: one ensemble per system, its replicas batched, no padding (a system holding more
+  than one worker's share of the moves is split into replica blocks, :func:`plan_jobs`); the jobs
+  run side by side in a pool of host threads (``workers``, default one per CPU core), each on its
+  own compiled program, and their outputs are merged into one summary and one ``final.*`` set.
 * ``"auto"`` (default): grouped on a CPU backend, padded on an accelerator.
 
 Why two: a CPU executes every slot of a padded sweep. With the thesis's sizes (65 % of the
@@ -15,17 +16,17 @@ slots padding, 3 replicas), one padded call took 1.6-1.9x as long as the 15 memb
 one on the project's 2-core CPU. The grouped call took 0.65-0.70x as long
 (``experiments/bench_protocols.py``): it runs no padding, batches each system's replicas and
 keeps both cores busy. An accelerator runs the members of one program in parallel, which is
-what padding pays for. Both layouts give every member the same start (the same insertion key) and the same
-member key; they differ in the sequential visiting order (a permutation of N_max slots against
-one of the system's own n), so they agree in distribution, not bit for bit. A grouped member is
-bit-identical to its system run alone with the same keys (tested).
+what padding pays for. Both layouts give every member the same start (the same insertion key)
+and the same member key; they differ in the sequential visiting order (a permutation of N_max
+slots against one of the system's own n), so they agree in distribution, not bit for bit. A
+grouped member is bit-identical to its system run alone with the same keys (tested).
 
 The grouped output folder holds ``run.json``, ``starts.npz`` (every member's start),
 ``summary.json``, ``size_scan.csv``, ``trace.csv`` (global member numbers) and ``final.npz`` /
 ``final.gsd`` / ``final.xyz`` in the padded layout's format (members padded to N_max with an
-``active`` mask, one frame per member), plus one complete run folder per system
-(``system_00_n64``, ...: its own checkpoints, trace, cycles, samples and trajectories).
-``hsjax run --resume OUT`` resumes every system from its own latest checkpoint.
+``active`` mask, one frame per member), plus one complete run folder per job
+(``system_00_n64``, ``system_04_n1000_r0-1``, ...: its own checkpoints, trace, cycles, samples
+and trajectories). ``hsjax run --resume OUT`` resumes every job from its own latest checkpoint.
 
 **Padded layout.** Every member is padded to the largest N with inactive slots, which never
 move and never collide (they are left out of the neighbour lists and of every sweep). Each member
@@ -305,23 +306,21 @@ class SizeScanResult:
         """Global member numbers of system ``system``."""
         return np.flatnonzero(np.asarray(self.members) == system)
 
-    def _stack(self, system, field):
-        n = self.systems[system][0]
+    def _stack(self, system, values_of):
+        """``values_of(ensemble)`` (B, N, ...) for the system's members, padding slots dropped."""
         if self.layout == "grouped":
-            return np.concatenate([np.asarray(getattr(j.ensemble, field) if field == "diameters" else
-                                              j.ensemble.state.positions, np.float64)
+            return np.concatenate([np.asarray(values_of(j.ensemble), np.float64)
                                    for j in self.jobs if j.system == system])
-        ens = self.ensemble
-        values = ens.diameters if field == "diameters" else ens.state.positions
-        return np.asarray(values, np.float64)[self.system_members(system)][:, :n]
+        n = self.systems[system][0]
+        return np.asarray(values_of(self.ensemble), np.float64)[self.system_members(system)][:, :n]
 
     def final_positions(self, system: int) -> np.ndarray:
         """(R, n, 3) final positions of the system's members, without padding slots [length]."""
-        return self._stack(system, "positions")
+        return self._stack(system, lambda ens: ens.state.positions)
 
     def final_diameters(self, system: int) -> np.ndarray:
         """(R, n) the system's members' diameters [length]."""
-        return self._stack(system, "diameters")
+        return self._stack(system, lambda ens: ens.diameters)
 
     @property
     def box(self) -> np.ndarray:
@@ -389,11 +388,11 @@ def size_scan(systems=THESIS_SIZES, box=(3.0, 3.0, 5.0), *, replicas: int = 3, s
             at half the scan's smallest diameter, the grouped one gives each ``fraction * d``).
         out_dir, progress, trace_every, checkpoint_every, chunk_hook: as
             :func:`hsjax.jobs.run_job` (``hsjax run --resume OUT`` continues a scan).
-            ``chunk_hook(job)`` runs in the worker thread of the job's system when grouped.
+            ``chunk_hook(job)`` runs in the job's worker thread when grouped.
         positions: optional starts per system (see :func:`padded_ensemble`).
         layout: ``"auto"`` (default), ``"padded"`` or ``"grouped"``.
-        workers: grouped layout: systems run at once in host threads (default the CPU count,
-            at most the number of systems; 1 runs them in turn in the calling thread).
+        workers: grouped layout: jobs run at once in host threads (default the CPU count, at
+            most the number of jobs; 1 runs them in turn in the calling thread, unsplit).
 
     Example:
         >>> result = size_scan([(20, 0.5), (40, 0.3)], (1.5, 1.5, 3.0), replicas=1,
@@ -476,6 +475,20 @@ def plan_jobs(systems, replicas: int, workers: int) -> list:
     return plan
 
 
+def checkpointed_folders(run_dir) -> list:
+    """``run_dir`` and those of its immediate sub-folders (a grouped scan's job folders) that hold
+    checkpoints."""
+    from . import checkpoint as ckpt_lib
+    from .jobs import CHECKPOINT_FOLDER
+
+    run_dir = os.fspath(run_dir)
+    if not os.path.isdir(run_dir):
+        return []
+    folders = [run_dir] + sorted(os.path.join(run_dir, f) for f in os.listdir(run_dir))
+    return [f for f in folders
+            if os.path.isdir(f) and ckpt_lib.Checkpointer(os.path.join(f, CHECKPOINT_FOLDER)).steps()]
+
+
 def is_grouped_scan(run_dir) -> bool:
     """Whether ``run_dir`` is the top folder of a size scan in the grouped layout."""
     path = os.path.join(os.fspath(run_dir), "run.json")
@@ -520,12 +533,11 @@ def _grouped_scan(systems, settings, specs, *, out_dir, progress, checkpoint_eve
     if out_dir is not None and not resuming:
         io_lib.ensure_writable_dir(out_dir)
         # any run's checkpoints (this folder's or a job folder's, whatever jobs that run had)
-        for folder in [out_dir] + sorted(os.path.join(out_dir, f) for f in os.listdir(out_dir)):
-            if os.path.isdir(folder) and ckpt_lib.Checkpointer(
-                    os.path.join(folder, jobs_lib.CHECKPOINT_FOLDER)).steps():
-                raise ckpt_lib.CheckpointError(
-                    f"--out: {out_dir!r} already holds checkpoints of a run ({folder}); continue it with "
-                    f"--resume {out_dir} or choose another output folder")
+        held = checkpointed_folders(out_dir)
+        if held:
+            raise ckpt_lib.CheckpointError(
+                f"--out: {out_dir!r} already holds checkpoints of a run ({held[0]}); continue it with "
+                f"--resume {out_dir} or choose another output folder")
     t0 = time.perf_counter()
     groups = grouped_ensembles(systems, settings["box"], replicas=settings["replicas"], seed=settings["seed"],
                                temperature=settings["temperature"], thermal=settings["thermal"],
