@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import io as _io
+import errno
 import json
 import os
 import tempfile
@@ -26,11 +27,20 @@ def ensure_writable_dir(path) -> str:
     path = os.fspath(path)
     try:
         os.makedirs(path, exist_ok=True)
-        probe = tempfile.NamedTemporaryFile(dir=path, prefix=".hsjax-probe-", delete=True)
-        probe.write(b"x" * 4096)
-        probe.flush()
-        os.fsync(probe.fileno())
-        probe.close()
+        # Unbuffered writes on a raw descriptor: a failed probe leaves no buffered bytes behind for
+        # a file object's finaliser to flush (and fail on, with a traceback) at interpreter exit.
+        fd, probe = tempfile.mkstemp(dir=path, prefix=".hsjax-probe-")
+        try:
+            left = memoryview(b"x" * 4096)
+            while left:  # a short write is retried, so that the OS reports why (EFBIG, ENOSPC)
+                written = os.write(fd, left)
+                if written == 0:
+                    raise OSError(errno.ENOSPC, "no space left for a 4 KiB probe file")
+                left = left[written:]
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+            os.unlink(probe)
     except OSError as exc:
         raise OutputError(f"--out: cannot write to {path!r} ({exc.strerror or exc})") from None
     return path
