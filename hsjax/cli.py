@@ -17,7 +17,6 @@ user.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
@@ -115,8 +114,15 @@ def _add_outputs(parser):
                         default=DEFAULT_CHECKPOINT_EVERY,
                         help="checkpoint every this many sweeps (with --out; 0: never); continue with "
                         "hsjax run --resume OUT")
+    _add_overwrite(parser)
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.add_argument("--no-progress", action="store_true")
+
+
+def _add_overwrite(parser):
+    parser.add_argument("--overwrite", action="store_true",
+                        help="the --out folder may hold another run: remove that run's files first "
+                        "(without it such a folder is refused)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -206,6 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="checkpoint every this many sweeps (default 10000; 0: never)")
     run.add_argument("--trace-every", type=_positive_int("--trace-every"), default=100,
                      help="sweeps per trace.csv row (1: every pass, like the thesis's mc3d.erg)")
+    _add_overwrite(run)
     run.add_argument("--json", action="store_true", help="print the summary as JSON")
     run.add_argument("--no-progress", action="store_true")
 
@@ -218,7 +225,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _number(value, spec=".4f") -> str:
+    """``value`` formatted, or ``-`` where it is undefined (None)."""
+    return "-" if value is None else format(value, spec)
+
+
+def _stat(st) -> str:
+    if not st or st.get("mean") is None:
+        return "undefined" + (f" ({st['note']})" if st and st.get("note") else "")
+    spread = "" if st.get("std") is None else f" +- {st['std']:.4f}"
+    return f"phi {st['mean']:.4f}{spread} (n = {st['count']})"
+
+
 def _print_summary(summary: dict) -> None:
+    """The summary as aligned lines; undefined values print as ``-`` with the reason."""
     phi = summary.get("bulk_packing_fraction")
     lines = [
         f"replicas            {summary['replicas']}",
@@ -228,26 +248,27 @@ def _print_summary(summary: dict) -> None:
         if proto["kind"] == "pour":
             lines.append(f"pour passes         {proto['passes']} (converged: {proto['converged']})")
         elif proto["kind"] == "shake":
-            lines.append(f"shake cycles        {proto['cycles']} (amplitude {proto['amplitude'][0]:.4g})")
+            amplitude = proto["amplitude"]
+            amplitude = amplitude[0] if isinstance(amplitude, list) and amplitude else amplitude
+            lines.append(f"shake cycles        {proto['cycles']} (amplitude "
+                         f"{_number(amplitude if isinstance(amplitude, (int, float)) else None, '.4g')})")
             for rec in proto["records"] if isinstance(proto["records"], list) else []:
-                phi = rec["bulk_packing_fraction"]
-                text = ", ".join("-" if v is None else f"{v:.4f}" for v in phi)
+                text = ", ".join(_number(v) for v in rec["bulk_packing_fraction"])
                 lines.append(f"  cycle {rec['cycle']:<3d}        passes {rec['passes']}  bulk phi {text}")
         elif proto["kind"] == "anneal":
             labels = "; ".join(s["label"] for s in proto["schedules"])
             lines.append(f"anneal sweeps       {proto['sweeps']} ({labels})")
-    for row in summary.get("schedule_sweep", []):
-        st = row["bulk_packing_fraction"]
-        lines.append(f"schedule            {row['label']}: phi {st['mean']:.4f} +- {st['std']:.4f} "
-                     f"(n = {st['count']})")
-    for row in summary.get("size_scan", []):
-        st = row["bulk_packing_fraction"]
-        lines.append(f"N = {row['n']:<5d} d = {row['diameter']:<6g} phi {st['mean']:.4f} +- {st['std']:.4f} "
-                     f"(n = {st['count']})" + (f"  passes {row['passes']}" if "passes" in row else ""))
+    for row in summary.get("schedule_sweep") or []:
+        lines.append(f"schedule            {row['label']}: {_stat(row['bulk_packing_fraction'])}")
+    for row in summary.get("size_scan") or []:
+        lines.append(f"N = {row['n']:<5d} d = {row['diameter']:<6g} {_stat(row['bulk_packing_fraction'])}"
+                     + (f"  passes {row['passes']}" if "passes" in row else ""))
     if phi is not None:
-        lines.append("bulk packing frac.  " + ", ".join(f"{v:.4f}" for v in phi)
+        lines.append("bulk packing frac.  " + ", ".join(_number(v) for v in phi)
                      + "  (3 d above the floor to 2 d below the top)")
-    lines.append("mean height         " + ", ".join(f"{v:.4f}" for v in summary["mean_height"]))
+    if summary.get("bulk_packing_fraction_note"):
+        lines.append(f"bulk region         undefined where '-': {summary['bulk_packing_fraction_note']}")
+    lines.append("mean height         " + ", ".join(_number(v) for v in summary["mean_height"]))
     lines.append(f"overlaps            {summary['overlaps']}")
     lines.append(f"wall time           {summary['wall_time_s']:.2f} s (sampling; start "
                  f"{summary['init']['seconds']:.2f} s)")
@@ -276,7 +297,8 @@ def _run_pour(args) -> dict:
                          neighbour_list=args.neighbour_list)
     spec = RunSpec(scene=scene, init=InitSpec("random", {}), protocols=[ProtocolSpec("pour", _pour_options(args))],
                    seed=args.seed, replicas=args.replicas)
-    return execute(spec, args.out, progress=not args.no_progress, checkpoint_every=_checkpoint_every(args))
+    return execute(spec, args.out, progress=not args.no_progress, checkpoint_every=_checkpoint_every(args),
+                   overwrite=args.overwrite)
 
 
 def _run_shake(args) -> dict:
@@ -301,7 +323,8 @@ def _run_shake(args) -> dict:
         shake.update(_pour_options(args, max_sweeps=args.cycle_max_sweeps))
     protocols.append(ProtocolSpec("shake", shake))
     spec = RunSpec(scene=scene, init=init, protocols=protocols, seed=args.seed, replicas=args.replicas)
-    return execute(spec, args.out, progress=not args.no_progress, checkpoint_every=_checkpoint_every(args))
+    return execute(spec, args.out, progress=not args.no_progress, checkpoint_every=_checkpoint_every(args),
+                   overwrite=args.overwrite)
 
 
 def _run_anneal(args) -> dict:
@@ -315,7 +338,7 @@ def _run_anneal(args) -> dict:
     schedules = [schedules_lib.parse(t) for t in texts]
     result = schedule_sweep(scene, schedules, replicas=args.replicas, seed=args.seed, quench=args.quench,
                             chunk=args.chunk, out_dir=args.out, progress=not args.no_progress,
-                            checkpoint_every=_checkpoint_every(args))
+                            checkpoint_every=_checkpoint_every(args), overwrite=args.overwrite)
     return result.summary
 
 
@@ -335,7 +358,8 @@ def _run_scan(args) -> dict:
     result = size_scan(systems, args.box, replicas=args.replicas, seed=args.seed, protocols=[pour],
                        temperature=args.temperature, max_move_fraction=args.max_move_fraction,
                        dtype=args.dtype, out_dir=args.out, progress=not args.no_progress,
-                       checkpoint_every=_checkpoint_every(args), layout=args.layout, workers=args.workers)
+                       checkpoint_every=_checkpoint_every(args), layout=args.layout, workers=args.workers,
+                       overwrite=args.overwrite)
     return result.summary
 
 
@@ -347,7 +371,7 @@ def _run_file(args) -> dict:
     if args.resume is not None:
         spec = load_scene_file(args.scene) if args.scene else None
         return resume(args.resume, spec, replicas=args.replicas, out_dir=args.out,
-                      progress=not args.no_progress, checkpoint_every=every)
+                      progress=not args.no_progress, checkpoint_every=every, overwrite=args.overwrite)
     if args.scene is None:
         raise ValueError("run: give a scene file (or --resume DIR to continue a run)")
     if args.out is None:
@@ -355,7 +379,8 @@ def _run_file(args) -> dict:
     spec = load_scene_file(args.scene)
     return execute(spec, args.out, replicas=args.replicas, progress=not args.no_progress,
                    trace_every=args.trace_every,
-                   checkpoint_every=DEFAULT_CHECKPOINT_EVERY if every is None else every)
+                   checkpoint_every=DEFAULT_CHECKPOINT_EVERY if every is None else every,
+                   overwrite=args.overwrite)
 
 
 def main(argv=None) -> int:
@@ -396,7 +421,9 @@ def main(argv=None) -> int:
         print("hsjax: interrupted" + hint, file=sys.stderr)
         return 130
     if args.json:
-        print(json.dumps(summary, indent=2))
+        from .io import dumps
+
+        print(dumps(summary, indent=2))
     else:
         _print_summary(summary)
         out = getattr(args, "out", None) or getattr(args, "resume", None)

@@ -6,24 +6,43 @@ A run killed while writing therefore leaves the previous complete file in place,
 from __future__ import annotations
 
 import csv
-import io as _io
 import errno
+import io as _io
 import json
+import math
 import os
 import tempfile
+import threading
 
 import numpy as np
 
 __all__ = ["atomic_write_bytes", "write_json", "write_npz", "write_csv", "ensure_writable_dir",
-           "OutputError"]
+           "OutputError", "file_mode", "json_ready", "dumps"]
+
+_UMASK_LOCK = threading.Lock()
+
+
+def current_umask() -> int:
+    """The process's umask (read without leaving it changed; threads serialised)."""
+    with _UMASK_LOCK:
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return mask
+
+
+def file_mode() -> int:
+    """The permission mode of every output file: read-write for its owner, readable as the
+    process's umask allows (0o644 under the usual umask 022), whichever library wrote it."""
+    return 0o666 & ~current_umask()
 
 
 class OutputError(OSError):
     """The output folder cannot be used."""
 
 
-def ensure_writable_dir(path) -> str:
-    """Create ``path`` if needed and prove it is writable now (not after an hour of running)."""
+def ensure_writable_dir(path, option: str = "--out") -> str:
+    """Create ``path`` if needed and prove it is writable now (not after an hour of running);
+    ``option`` names the folder's parameter in the error."""
     path = os.fspath(path)
     try:
         os.makedirs(path, exist_ok=True)
@@ -42,7 +61,7 @@ def ensure_writable_dir(path) -> str:
             os.close(fd)
             os.unlink(probe)
     except OSError as exc:
-        raise OutputError(f"--out: cannot write to {path!r} ({exc.strerror or exc})") from None
+        raise OutputError(f"{option}: cannot write to {path!r} ({exc.strerror or exc})") from None
     return path
 
 
@@ -56,6 +75,7 @@ def atomic_write_bytes(path, data: bytes) -> None:
             handle.write(data)
             handle.flush()
             os.fsync(handle.fileno())
+        os.chmod(tmp, file_mode())  # mkstemp made it 0600
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -63,8 +83,33 @@ def atomic_write_bytes(path, data: bytes) -> None:
         raise
 
 
+def json_ready(value):
+    """``value`` with NumPy types made plain and every NaN or infinity made None, so that it
+    serialises as strict JSON (which has no NaN token)."""
+    if isinstance(value, dict):
+        return {str(key): json_ready(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_ready(item) for item in value]
+    if isinstance(value, np.ndarray):
+        return json_ready(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        value = float(value)
+        return value if math.isfinite(value) else None
+    return value
+
+
+def dumps(obj, **kwargs) -> str:
+    """Strict JSON text of ``obj`` (see :func:`json_ready`)."""
+    return json.dumps(json_ready(obj), allow_nan=False, default=_json_default, **kwargs)
+
+
 def write_json(path, obj) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, default=_json_default) + "\n").encode())
+    """Write ``obj`` as strict JSON (undefined numbers as null), atomically."""
+    atomic_write_bytes(path, (dumps(obj, indent=2) + "\n").encode())
 
 
 def write_npz(path, **arrays) -> None:

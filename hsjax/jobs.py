@@ -4,25 +4,9 @@
 a protocol list on any prepared ensemble (the padded ensembles of :mod:`hsjax.studies`);
 :func:`resume` continues a run from its last checkpoint, bit-identically.
 
-Output contract of a run folder:
-
-* ``summary.json``: scene, seed, replicas, per-protocol results (pour passes per member, shake
-  cycles, anneal schedules), per-member final results, wall time, trial moves per second.
-* ``trace.csv``: one row per member every ``every`` sweeps (100 by default; a sample protocol's
-  own ``every``): protocol index and kind, member, sweep, potential energy ``U / (m_ref g d_ref)``,
-  acceptance rate over the interval, lowest and highest centre height. It is the equivalent of
-  the thesis's per-pass energy file ``mc3d.erg`` (``trace_every = 1`` gives every pass).
-* ``final.npz``: ``positions`` (B, N, 3), ``diameters`` (N,), ``box`` (3,), ``periodic`` (3,),
-  ``active`` (B, N), ``member_diameters`` (B, N).
-* ``final.gsd``, ``final.xyz``: the final packings, one frame per member (see
-  :mod:`hsjax.trajectory`); ``trajectory/member_BBB.gsd`` and ``.xyz``: frames after every
-  protocol, every shake cycle and every sample.
-* ``cycles.csv`` (shake protocols): protocol, cycle, member, passes, energy after the lift and
-  after settling, bulk packing fraction.
-* ``samples.npz`` (sample protocols): ``positions`` (B, S, N, 3), ``sweeps`` (S,).
-* ``run.json``: the recipe (scene, seed, replicas, init, protocols), enough to resume.
-* ``checkpoints/`` (with ``checkpoint_every``): orbax checkpoints (:mod:`hsjax.checkpoint`) and
-  ``progress.json`` (the sweeps done after the latest chunk, and those of the latest checkpoint).
+The run folder's files and how they land (claimed, staged, committed when the run has finished)
+are :mod:`hsjax.outputs`'s contract. ``trace.csv`` is the equivalent of the thesis's per-pass
+energy file ``mc3d.erg`` (``trace_every = 1`` gives every pass).
 
 Checkpoints are written between chunks every ``checkpoint_every`` sweeps, at the end of every
 protocol, and on Ctrl-C (the last completed chunk), so a run killed hard loses at most one
@@ -46,6 +30,7 @@ from . import __version__
 from . import checkpoint as ckpt_lib
 from . import initial
 from . import io as io_lib
+from . import outputs
 from . import protocols as protocols_lib
 from . import rng as rng_lib
 from . import run as run_lib
@@ -274,12 +259,12 @@ def _trace_every(protocol, trace_every):
 class _Job:
     """A resumable run of a protocol list on one ensemble (host object)."""
 
-    def __init__(self, ens, protocols, *, recipe, out_dir, progress, trace_every, checkpoint_every,
-                 chunk_hook, init_seconds=0.0):
+    def __init__(self, ens, protocols, *, recipe, folder: Optional[outputs.RunFolder], progress, trace_every,
+                 checkpoint_every, chunk_hook, init_seconds=0.0, checkpoint_dir=None):
         self.ens = ens
         self.protocols = list(protocols)
         self.recipe = recipe
-        self.out_dir = out_dir
+        self.folder = folder
         self.progress = progress
         self.trace_every = int(trace_every)
         self.checkpoint_every = int(checkpoint_every or 0)
@@ -296,8 +281,13 @@ class _Job:
         self.since_save = 0
         self.saved_at = None  # (index, done) of the last checkpoint
         self.checkpointer = None
-        if out_dir is not None and self.checkpoint_every > 0:
-            self.checkpointer = ckpt_lib.Checkpointer(os.path.join(out_dir, CHECKPOINT_FOLDER))
+        if folder is not None and self.checkpoint_every > 0:
+            self.checkpointer = ckpt_lib.Checkpointer(checkpoint_dir or folder.checkpoint_dir)
+
+    @property
+    def out_dir(self) -> Optional[str]:
+        """The run's folder (None without outputs)."""
+        return None if self.folder is None else self.folder.path
 
     # -- checkpoints
     def _snapshot(self):
@@ -319,16 +309,18 @@ class _Job:
         step = self.checkpointer.save(tree, meta)
         self.saved_at = (self.index, self.done, self.position is None)
         self.since_save = 0
+        self.folder.publish()  # the folder now holds a resumable run: its recipe goes into place
         self._write_progress(step)
 
     def _write_progress(self, step=None):
-        if self.checkpointer is None:
+        """``progress.json`` beside the checkpoints, once there is one to resume from."""
+        if self.checkpointer is None or self.saved_at is None:
             return
         info = dict(protocol=self.index, sweeps=self.done,
                     checkpoint=None if self.saved_at is None else dict(
                         step=step if step is not None else self.checkpointer.latest_step(),
                         protocol=self.saved_at[0], sweeps=self.saved_at[1]))
-        io_lib.write_json(os.path.join(self.out_dir, "progress.json"), info)
+        io_lib.write_json(os.path.join(os.path.dirname(self.checkpointer.directory), "progress.json"), info)
 
     def load(self, tree, meta):
         self.index = int(meta["protocol"])
@@ -394,7 +386,10 @@ class _Job:
             raise
         if self.checkpointer is not None:
             self.checkpointer.close()
-        return self.finish()
+        summary = self.finish()
+        if self.folder is not None:
+            self.folder.commit()  # a study's job commits with its study
+        return summary
 
     # -- outputs
     def finish(self) -> dict:
@@ -408,6 +403,7 @@ class _Job:
         check = _check_members(scene, final, member_d, active)
         padded = not bool(active.all()) or not np.allclose(member_d, np.asarray(scene.diameters)[None])
         summary = dict(
+            format_version=outputs.FORMAT_VERSION,
             hsjax_version=__version__,
             scene=scene.to_dict(),
             seed=self.recipe.get("seed"),
@@ -439,14 +435,14 @@ class _Job:
                 phi = [None if np.isnan(v) else float(v) for v in thin]
                 region = "1 d above the floor to 1 d below the top (too thin a bed for 3 d / 2 d)"
             summary["schedule_sweep"] = studies.schedule_table(summary, phi, region)
-        out = self.out_dir
-        if out is None:
+        if self.folder is None:
             return summary
+        stage = self.folder.stage
         kinds = [p.kind for p in self.protocols]
-        io_lib.write_npz(os.path.join(out, "final.npz"), positions=final,
-                         diameters=np.asarray(scene.diameters), box=np.asarray(scene.box),
-                         periodic=np.asarray(scene.periodic), active=active, member_diameters=member_d)
-        io_lib.write_csv(os.path.join(out, "trace.csv"),
+        groups, labels = _member_groups(self.recipe, summary, ens.size)
+        outputs.write_final(stage("final.npz"), final, member_d, np.asarray(scene.box), np.asarray(scene.periodic),
+                            active, groups=groups, labels=labels)
+        io_lib.write_csv(stage("trace.csv"),
                          ["protocol", "kind", "member", "sweep", "potential_energy", "acceptance",
                           "z_min", "z_max"], self.recorder.csv_rows(kinds))
         cycle_rows = []
@@ -461,24 +457,23 @@ class _Job:
                                        "" if lifted is None else f"{lifted:.9g}", f"{rec['energy'][b]:.9g}",
                                        "" if phi is None else f"{phi:.6g}"])
         if cycle_rows:
-            io_lib.write_csv(os.path.join(out, "cycles.csv"),
+            io_lib.write_csv(stage("cycles.csv"),
                              ["protocol", "cycle", "member", "passes", "lifted_energy", "energy",
                               "bulk_packing_fraction"], cycle_rows)
         if self.samples is not None:
-            io_lib.write_npz(os.path.join(out, "samples.npz"), positions=self.samples[0],
+            io_lib.write_npz(stage("samples.npz"), positions=self.samples[0],
                              sweeps=np.asarray(self.samples[1]))
         box = np.asarray(scene.box, np.float64)
         masses = np.asarray(ens.weights, np.float64) * float(scene.reference_diameter)
         energies = protocols_lib.member_energies(ens)
-        _atomic(os.path.join(out, "final.gsd"), lambda p: trajectory.write_gsd(
+        _atomic(stage("final.gsd"), lambda p: trajectory.write_gsd(
             p, final, member_d, box, active=active, masses=masses, sweeps=[self.done] * ens.size,
             members=np.arange(ens.size), energies=energies))
-        _atomic(os.path.join(out, "final.xyz"), lambda p: trajectory.write_xyz(
+        _atomic(stage("final.xyz"), lambda p: trajectory.write_xyz(
             p, final, member_d, box, periodic=scene.periodic, active=active, sweeps=[self.done] * ens.size,
             members=np.arange(ens.size), energies=energies))
         if self.frames:
-            folder = os.path.join(out, "trajectory")
-            os.makedirs(folder, exist_ok=True)
+            folder = os.path.dirname(stage(os.path.join("trajectory", "member_000.gsd")))
             stack = np.stack([f[0] for f in self.frames], axis=1)  # (B, F, N, 3)
             sweeps = [f[1] for f in self.frames]
             for b in range(ens.size):
@@ -489,8 +484,26 @@ class _Job:
                 _atomic(base + ".xyz", lambda p, b=b: trajectory.write_xyz(
                     p, stack[b], member_d[b], box, periodic=scene.periodic, active=active[b], sweeps=sweeps,
                     members=[b] * len(sweeps)))
-        io_lib.write_json(os.path.join(out, "summary.json"), summary)
+        if summary.get("size_scan") is not None:
+            studies.write_size_scan_csv(stage("size_scan.csv"), summary["size_scan"])
+        io_lib.write_json(stage("summary.json"), summary)
         return summary
+
+
+def _member_groups(recipe, summary, batch):
+    """``(groups (B,), labels)`` of a study's members for ``final.npz``: the system of each member
+    of a padded size scan, the schedule of each member of an anneal; ``(None, None)`` otherwise."""
+    study = recipe.get("study") or {}
+    if study.get("kind") == "size_scan":
+        labels = [f"N={int(n)} d={float(d):g}" for n, d in study["systems"]]
+        return np.asarray(study["members"], np.int64), labels
+    if study.get("kind") == "size_scan_job":
+        return (np.zeros(batch, np.int64),
+                [f"N={int(study['n'])} d={float(study['diameter']):g}"])
+    anneals = [p for p in summary.get("protocols", []) if p["kind"] == "anneal"]
+    if anneals:
+        return np.asarray(anneals[-1]["schedule_of_member"], np.int64), [s["label"] for s in anneals[-1]["schedules"]]
+    return None, None
 
 
 def _atomic(path, write):
@@ -505,32 +518,36 @@ def _atomic(path, write):
 
 
 # ----------------------------------------------------------------------------- entry points
-def _prepare_out(out_dir, recipe):
-    if out_dir is None:
-        return
-    io_lib.ensure_writable_dir(out_dir)
-    existing = ckpt_lib.Checkpointer(os.path.join(out_dir, CHECKPOINT_FOLDER)).steps()
-    if existing:
-        raise ckpt_lib.CheckpointError(
-            f"--out: {out_dir!r} already holds checkpoints of a run; continue it with --resume {out_dir} "
-            "or choose another output folder")
-    io_lib.write_json(os.path.join(out_dir, "run.json"), recipe)
+def open_folder(out_dir, recipe: dict, *, overwrite: bool = False,
+                parent: Optional[outputs.RunFolder] = None, name: Optional[str] = None):
+    """Claim a run's folder (:class:`~hsjax.outputs.RunFolder`) and stage its ``run.json``;
+    None without ``out_dir``. ``parent`` and ``name``: the folder of a study's job."""
+    if parent is not None:
+        folder = parent.child(name)
+    elif out_dir is None:
+        return None
+    else:
+        folder = outputs.RunFolder(out_dir, overwrite=overwrite).claim()
+    io_lib.write_json(folder.live("run.json"), recipe)
+    return folder
 
 
 def run_job(ens, protocols, *, recipe: dict, out_dir: Optional[str] = None, progress: bool = True,
             trace_every: int = 100, checkpoint_every: int = 0, chunk_hook: Optional[Callable] = None,
-            init_seconds: float = 0.0) -> dict:
+            init_seconds: float = 0.0, overwrite: bool = False) -> dict:
     """Run ``protocols`` (a list of :class:`~hsjax.config.ProtocolSpec`) on a prepared ensemble.
 
     Args:
         ens: the :class:`~hsjax.run.Ensemble`.
         protocols: the protocol list (kinds pour, shake, anneal, sample), run in order.
         recipe: JSON description of the run (``run.json``; checked on resume).
-        out_dir: output folder (None: no files, the summary only).
+        out_dir: output folder (None: no files, the summary only); one that holds another run is
+            refused unless ``overwrite`` (see :class:`~hsjax.outputs.RunFolder`).
         progress: progress bars.
         trace_every: sweeps per ``trace.csv`` row (sample protocols use their ``every``).
         checkpoint_every: checkpoint every this many sweeps (0: never; needs ``out_dir``).
         chunk_hook: ``chunk_hook(job)`` after every chunk (tests, monitoring).
+        overwrite: remove another run's files from ``out_dir`` first.
 
     Returns:
         the summary dict (also written to ``summary.json``).
@@ -540,38 +557,61 @@ def run_job(ens, protocols, *, recipe: dict, out_dir: Optional[str] = None, prog
     if int(checkpoint_every or 0) < 0:
         raise ValueError(f"--checkpoint-every: expected an integer >= 0, got {checkpoint_every!r}")
     return _run_job(ens, protocols, recipe=recipe, out_dir=out_dir, progress=progress, trace_every=trace_every,
-                    checkpoint_every=checkpoint_every, chunk_hook=chunk_hook, init_seconds=init_seconds)[0]
+                    checkpoint_every=checkpoint_every, chunk_hook=chunk_hook, init_seconds=init_seconds,
+                    overwrite=overwrite)[0]
 
 
 def _run_job(ens, protocols, *, recipe, out_dir, progress, trace_every, checkpoint_every, chunk_hook,
-             init_seconds):
+             init_seconds, overwrite=False, parent=None, name=None):
+    """:func:`run_job`; returns ``(summary, job)``. With ``parent``, the job's folder is
+    ``parent.child(name)`` and commits with its study."""
     recipe = dict(recipe, trace_every=int(trace_every))
-    _prepare_out(out_dir, recipe)
-    job = _Job(ens, protocols, recipe=recipe, out_dir=out_dir, progress=progress, trace_every=trace_every,
+    folder = open_folder(out_dir, recipe, overwrite=overwrite, parent=parent, name=name)
+    job = _Job(ens, protocols, recipe=recipe, folder=folder, progress=progress, trace_every=trace_every,
                checkpoint_every=checkpoint_every, chunk_hook=chunk_hook, init_seconds=init_seconds)
-    return job.run(), job
+    with _aborting(folder):
+        return job.run(), job
+
+
+class _aborting:
+    """Context: on any exception (Ctrl-C included) drop the folder's staged files, so that a
+    failed run leaves its folder as it was (apart from checkpoints it can resume from)."""
+
+    def __init__(self, folder):
+        self.folder = folder
+
+    def __enter__(self):
+        return self.folder
+
+    def __exit__(self, kind, value, traceback):
+        if kind is not None and self.folder is not None:
+            self.folder.abort()
+        return False
 
 
 def execute(spec: RunSpec, out_dir: Optional[str] = None, *, replicas: Optional[int] = None,
             progress: bool = True, trace_every: int = 100, checkpoint_every: int = 0,
-            chunk_hook: Optional[Callable] = None) -> dict:
-    """Run a scene file's protocols on ``replicas`` members and write the outputs to ``out_dir``."""
+            chunk_hook: Optional[Callable] = None, overwrite: bool = False) -> dict:
+    """Run a scene file's protocols on ``replicas`` members and write the outputs to ``out_dir``
+    (refused if it holds another run, unless ``overwrite``)."""
     scene = spec.scene
     batch = int(replicas or spec.replicas)
     if batch < 1:
         raise ValueError(f"--replicas: must be >= 1, got {batch}")
     check_protocols(scene, spec.protocols)
     recipe = dict(spec_to_dict(spec, replicas=batch), trace_every=int(trace_every))
-    _prepare_out(out_dir, recipe)  # fail on a bad folder before the (possibly long) insertion
-    order_key, member_keys, init_keys = rng_lib.ensemble_keys(spec.seed, batch)
-    t0 = time.perf_counter()
-    starts = np.stack([initial_positions(scene, spec.init, init_keys[b]) for b in range(batch)])
-    init_time = time.perf_counter() - t0
-    ens = run_lib.make_ensemble(scene, starts, order_key=order_key, member_keys=member_keys)
-    job = _Job(ens, spec.protocols, recipe=recipe, out_dir=out_dir, progress=progress,
-               trace_every=trace_every, checkpoint_every=checkpoint_every, chunk_hook=chunk_hook,
-               init_seconds=init_time)
-    return job.run()
+    # claim the folder before the (possibly long) insertion: a bad folder fails at once
+    folder = open_folder(out_dir, recipe, overwrite=overwrite)
+    with _aborting(folder):
+        order_key, member_keys, init_keys = rng_lib.ensemble_keys(spec.seed, batch)
+        t0 = time.perf_counter()
+        starts = np.stack([initial_positions(scene, spec.init, init_keys[b]) for b in range(batch)])
+        init_time = time.perf_counter() - t0
+        ens = run_lib.make_ensemble(scene, starts, order_key=order_key, member_keys=member_keys)
+        job = _Job(ens, spec.protocols, recipe=recipe, folder=folder, progress=progress,
+                   trace_every=trace_every, checkpoint_every=checkpoint_every, chunk_hook=chunk_hook,
+                   init_seconds=init_time)
+        return job.run()
 
 
 def checkpoint_folder(run_dir) -> str:
@@ -585,7 +625,7 @@ def checkpoint_folder(run_dir) -> str:
 
 def resume(run_dir, spec: Optional[RunSpec] = None, *, replicas: Optional[int] = None,
            out_dir: Optional[str] = None, progress: bool = True, checkpoint_every: Optional[int] = None,
-           chunk_hook: Optional[Callable] = None) -> dict:
+           chunk_hook: Optional[Callable] = None, overwrite: bool = False) -> dict:
     """Continue a run from its latest checkpoint (bit-identical to an uninterrupted run).
 
     Args:
@@ -595,7 +635,8 @@ def resume(run_dir, spec: Optional[RunSpec] = None, *, replicas: Optional[int] =
         spec: optional scene file; it must describe the same run (scene, seed, replicas, init,
             protocols) as the checkpoint.
         replicas: optional, checked against the checkpoint like ``spec``.
-        out_dir: where to write the outputs (default ``run_dir``).
+        out_dir: where to write the outputs (default ``run_dir``; another folder must not
+            hold another run, unless ``overwrite``).
         checkpoint_every: override the interval (default: the checkpoint's).
 
     Raises:
@@ -611,12 +652,13 @@ def resume(run_dir, spec: Optional[RunSpec] = None, *, replicas: Optional[int] =
         return studies.resume_size_scan(run_dir, progress=progress, checkpoint_every=checkpoint_every,
                                         chunk_hook=chunk_hook).summary
     return _resume_job(run_dir, spec, replicas=replicas, out_dir=out_dir, progress=progress,
-                       checkpoint_every=checkpoint_every, chunk_hook=chunk_hook)[0]
+                       checkpoint_every=checkpoint_every, chunk_hook=chunk_hook, overwrite=overwrite)[0]
 
 
 def _resume_job(run_dir, spec=None, *, replicas=None, out_dir=None, progress=True, checkpoint_every=None,
-                chunk_hook=None):
-    """:func:`resume` of one job's folder; returns ``(summary, job)``."""
+                chunk_hook=None, overwrite=False, parent=None, name=None):
+    """:func:`resume` of one job's folder; returns ``(summary, job)``. With ``parent`` (a resumed
+    study's folder) the job's folder is ``parent.child(name)``."""
     folder = checkpoint_folder(run_dir)
     checkpointer = ckpt_lib.Checkpointer(folder)
     tree, meta = checkpointer.restore()
@@ -649,13 +691,16 @@ def _resume_job(run_dir, spec=None, *, replicas=None, out_dir=None, progress=Tru
     for entry in recipe["protocol"]:
         entry = dict(entry)
         protocols.append(ProtocolSpec(kind=entry.pop("kind"), options=entry))
-    out = os.fspath(out_dir) if out_dir is not None else os.fspath(run_dir)
-    io_lib.ensure_writable_dir(out)
+    if parent is not None:
+        out_folder = parent.child(name)
+    elif out_dir is None or os.path.abspath(out_dir) == os.path.abspath(run_dir):
+        out_folder = outputs.RunFolder(run_dir, option="--resume", resuming=True).claim()
+    else:  # the outputs go elsewhere; the checkpoints stay where they are
+        out_folder = outputs.RunFolder(out_dir, overwrite=overwrite).claim()
     every = meta.get("checkpoint_every", 0) if checkpoint_every is None else checkpoint_every
-    job = _Job(ens, protocols, recipe=recipe, out_dir=out, progress=progress,
+    job = _Job(ens, protocols, recipe=recipe, folder=out_folder, progress=progress,
                trace_every=int(meta.get("trace_every", recipe.get("trace_every", 100))),
-               checkpoint_every=every, chunk_hook=chunk_hook)
-    if job.checkpointer is not None:
-        job.checkpointer = ckpt_lib.Checkpointer(folder)
+               checkpoint_every=every, chunk_hook=chunk_hook, checkpoint_dir=folder)
     job.load(tree, meta)
-    return job.run(), job
+    with _aborting(out_folder):
+        return job.run(), job

@@ -424,12 +424,19 @@ class ShakeResult:
         """Per-cycle records as JSON-friendly dicts (one per cycle, lists over members)."""
         out = []
         for c in range(self.cycles):
-            out.append(dict(cycle=c + 1, passes=self.passes[c].tolist(),
-                            lifted_energy=[None if np.isnan(v) else float(v) for v in self.lifted_energy[c]],
-                            energy=self.energy[c].tolist(),
-                            bulk_packing_fraction=[None if np.isnan(v) else float(v)
-                                                   for v in self.packing_fraction[c + 1]],
-                            shaken=self.shaken[c].tolist()))
+            record = dict(cycle=c + 1, passes=self.passes[c].tolist(),
+                          lifted_energy=[None if np.isnan(v) else float(v) for v in self.lifted_energy[c]],
+                          energy=self.energy[c].tolist(),
+                          bulk_packing_fraction=[None if np.isnan(v) else float(v)
+                                                 for v in self.packing_fraction[c + 1]],
+                          shaken=self.shaken[c].tolist())
+            # undefined values (null in JSON) carry their reason
+            if any(v is None for v in record["lifted_energy"]):
+                record["lifted_energy_note"] = "null: the member had stopped (stalled) and was not lifted"
+            if any(v is None for v in record["bulk_packing_fraction"]):
+                record["bulk_packing_fraction_note"] = ("null: the bed is too thin for the bulk region "
+                                                        "(3 d above the floor to 2 d below the top)")
+            out.append(record)
         return out
 
 

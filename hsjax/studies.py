@@ -242,16 +242,26 @@ def grouped_ensembles(systems, box=(3.0, 3.0, 5.0), *, replicas: int = 1, seed=0
 
 
 def group_statistics(values, groups, num_groups: int) -> list:
-    """Per group: mean, standard deviation (ddof 1), standard error, count, values (NaN ignored)."""
+    """Per group: mean, standard deviation (ddof 1), standard error, count, values (undefined
+    member values ignored).
+
+    A statistic the group's values cannot define is None, and ``note`` says why (no defined
+    value; one value has no spread), so that JSON outputs stay strict.
+    """
     values = np.asarray([np.nan if v is None else v for v in values], np.float64)
     out = []
     for g in range(num_groups):
         v = values[np.asarray(groups) == g]
         v = v[~np.isnan(v)]
-        std = float(np.std(v, ddof=1)) if len(v) > 1 else float("nan")
-        out.append(dict(mean=float(np.mean(v)) if len(v) else float("nan"), std=std,
-                        sem=std / math.sqrt(len(v)) if len(v) > 1 else float("nan"), count=int(len(v)),
-                        values=v.tolist()))
+        count = int(len(v))
+        std = float(np.std(v, ddof=1)) if count > 1 else None
+        entry = dict(mean=float(np.mean(v)) if count else None, std=std,
+                     sem=std / math.sqrt(count) if std is not None else None, count=count, values=v.tolist())
+        if count == 0:
+            entry["note"] = "no member has a defined value"
+        elif count == 1:
+            entry["note"] = "one member: no spread (run more replicas for an error bar)"
+        out.append(entry)
     return out
 
 
@@ -372,7 +382,7 @@ def size_scan(systems=THESIS_SIZES, box=(3.0, 3.0, 5.0), *, replicas: int = 3, s
               dtype: str = "float32", strategy: str = "sequential", out_dir: Optional[str] = None,
               progress: bool = False, trace_every: int = 100, checkpoint_every: int = 0,
               chunk_hook=None, positions=None, layout: str = "auto",
-              workers: Optional[int] = None) -> SizeScanResult:
+              workers: Optional[int] = None, overwrite: bool = False) -> SizeScanResult:
     """Run systems of different N and diameter in one call (see the module notes on layouts).
 
     Args:
@@ -393,6 +403,8 @@ def size_scan(systems=THESIS_SIZES, box=(3.0, 3.0, 5.0), *, replicas: int = 3, s
         layout: ``"auto"`` (default), ``"padded"`` or ``"grouped"``.
         workers: grouped layout: jobs run at once in host threads (default the CPU count, at
             most the number of jobs; 1 runs them in turn in the calling thread, unsplit).
+        overwrite: remove another run's files from ``out_dir`` first (else such a folder is
+            refused).
 
     Example:
         >>> result = size_scan([(20, 0.5), (40, 0.3)], (1.5, 1.5, 3.0), replicas=1,
@@ -418,7 +430,7 @@ def size_scan(systems=THESIS_SIZES, box=(3.0, 3.0, 5.0), *, replicas: int = 3, s
                         dtype=dtype, strategy=strategy, trace_every=int(trace_every))
         return _grouped_scan(systems, settings, specs, out_dir=out_dir, progress=progress,
                              checkpoint_every=int(checkpoint_every or 0), chunk_hook=chunk_hook,
-                             positions=positions, workers=workers)
+                             positions=positions, workers=workers, overwrite=overwrite)
     t0 = time.perf_counter()
     ens, members, scene = padded_ensemble(systems, box, replicas=replicas, seed=seed, temperature=temperature,
                                           thermal=thermal, max_move_fraction=max_move_fraction, dtype=dtype,
@@ -433,9 +445,8 @@ def size_scan(systems=THESIS_SIZES, box=(3.0, 3.0, 5.0), *, replicas: int = 3, s
     recipe = _recipe(scene, seed, ens.size, specs, study, dict(method="random (per system)"))
     summary, job = jobs._run_job(ens, specs, recipe=recipe, out_dir=out_dir, progress=progress,
                                  trace_every=trace_every, checkpoint_every=checkpoint_every,
-                                 chunk_hook=chunk_hook, init_seconds=time.perf_counter() - t0)
-    if out_dir is not None:
-        _write_table_csv(out_dir, summary["size_scan"])
+                                 chunk_hook=chunk_hook, init_seconds=time.perf_counter() - t0,
+                                 overwrite=overwrite)
     return SizeScanResult(summary=summary, systems=systems, members=members, table=summary["size_scan"],
                           ensemble=job.ens, samples=job.samples, layout="padded")
 
@@ -519,9 +530,9 @@ def _grouped_recipe(systems, settings, specs, plan):
 
 
 def _grouped_scan(systems, settings, specs, *, out_dir, progress, checkpoint_every, chunk_hook, positions,
-                  workers, plan=None, resuming=False):
-    from . import checkpoint as ckpt_lib
+                  workers, plan=None, resuming=False, overwrite=False):
     from . import jobs as jobs_lib
+    from . import outputs
 
     if workers is None:
         workers = os.cpu_count() or 1
@@ -530,14 +541,22 @@ def _grouped_scan(systems, settings, specs, *, out_dir, progress, checkpoint_eve
     recipe = _grouped_recipe(systems, settings, specs, plan)
     job_specs = recipe["study"]["jobs"]
     workers = max(1, min(workers, len(job_specs)))
-    if out_dir is not None and not resuming:
-        io_lib.ensure_writable_dir(out_dir)
-        # any run's checkpoints (this folder's or a job folder's, whatever jobs that run had)
-        held = checkpointed_folders(out_dir)
-        if held:
-            raise ckpt_lib.CheckpointError(
-                f"--out: {out_dir!r} already holds checkpoints of a run ({held[0]}); continue it with "
-                f"--resume {out_dir} or choose another output folder")
+    folder = None
+    if out_dir is not None:  # refuses a folder holding another run (its checkpoints included)
+        folder = outputs.RunFolder(out_dir, option="--resume" if resuming else "--out", resuming=resuming,
+                                   overwrite=overwrite).claim()
+    with jobs_lib._aborting(folder):
+        return _run_grouped(systems, settings, specs, recipe, folder, progress=progress,
+                            checkpoint_every=checkpoint_every, chunk_hook=chunk_hook, positions=positions,
+                            workers=workers, resuming=resuming)
+
+
+def _run_grouped(systems, settings, specs, recipe, folder, *, progress, checkpoint_every, chunk_hook,
+                 positions, workers, resuming):
+    from . import checkpoint as ckpt_lib
+    from . import jobs as jobs_lib
+
+    job_specs = recipe["study"]["jobs"]
     t0 = time.perf_counter()
     groups = grouped_ensembles(systems, settings["box"], replicas=settings["replicas"], seed=settings["seed"],
                                temperature=settings["temperature"], thermal=settings["thermal"],
@@ -549,9 +568,9 @@ def _grouped_scan(systems, settings, specs, *, out_dir, progress, checkpoint_eve
             check_protocols(ens.scene, specs)
         except ConfigError as exc:
             raise ValueError(f"systems[{s}]: {exc}") from None
-    if out_dir is not None and not resuming:
-        io_lib.write_json(os.path.join(out_dir, "run.json"), dict(recipe, checkpoint_every=checkpoint_every))
-        io_lib.write_npz(os.path.join(out_dir, GROUPED_STARTS),
+    if folder is not None and not resuming:  # in place with the first checkpoint of any job
+        io_lib.write_json(folder.live("run.json"), dict(recipe, checkpoint_every=checkpoint_every))
+        io_lib.write_npz(folder.live(GROUPED_STARTS),
                          **{f"system_{s}": np.asarray(ens.state.positions) for s, (ens, _) in enumerate(groups)})
     stop = threading.Event()
     total = sum(n for n, _ in systems) * settings["replicas"]
@@ -562,7 +581,7 @@ def _grouped_scan(systems, settings, specs, *, out_dir, progress, checkpoint_eve
         n, d = systems[s]
         ens = groups[s][0] if len(spec["replicas"]) == settings["replicas"] else \
             run_lib.select_members(groups[s][0], spec["replicas"])
-        sub = None if out_dir is None else os.path.join(out_dir, spec["folder"])
+        sub = None if folder is None else os.path.join(folder.path, spec["folder"])
 
         def hook(job):
             if chunk_hook is not None:
@@ -575,12 +594,14 @@ def _grouped_scan(systems, settings, specs, *, out_dir, progress, checkpoint_eve
             if resuming and sub is not None and ckpt_lib.Checkpointer(
                     os.path.join(sub, jobs_lib.CHECKPOINT_FOLDER)).steps():
                 return jobs_lib._resume_job(sub, progress=progress, chunk_hook=hook,
-                                            checkpoint_every=checkpoint_every)
+                                            checkpoint_every=checkpoint_every, parent=folder,
+                                            name=spec["folder"])
             job_recipe = _recipe(ens.scene, settings["seed"], ens.size, specs, job_study,
                                  dict(method="random (per system)"))
-            return jobs_lib._run_job(ens, specs, recipe=job_recipe, out_dir=sub, progress=progress,
+            return jobs_lib._run_job(ens, specs, recipe=job_recipe, out_dir=None, progress=progress,
                                      trace_every=settings["trace_every"], checkpoint_every=checkpoint_every,
-                                     chunk_hook=hook, init_seconds=init_seconds * n * ens.size / total)
+                                     chunk_hook=hook, init_seconds=init_seconds * n * ens.size / total,
+                                     parent=folder, name=spec["folder"])
 
     # the largest jobs first, so that the pool's last jobs are short ones
     order = sorted(range(len(job_specs)),
@@ -617,8 +638,9 @@ def _grouped_scan(systems, settings, specs, *, out_dir, progress, checkpoint_eve
         table=summary["size_scan"], layout="grouped", samples=[r.samples for r in runs],
         jobs=[ScanJob(system=spec["system"], members=np.asarray(spec["members"]), folder=spec["folder"],
                       ensemble=r.ens) for spec, r in zip(job_specs, runs)])
-    if out_dir is not None:
-        _write_grouped_outputs(out_dir, result, runs, specs)
+    if folder is not None:
+        _write_grouped_outputs(folder, result, runs, specs)
+        folder.commit()
     return result
 
 
@@ -646,6 +668,7 @@ def _merge_results(results, sizes):
 
 def _merge_summaries(systems, settings, recipe, summaries, wall, workers) -> dict:
     from . import __version__
+    from .outputs import FORMAT_VERSION
 
     sizes = [s["replicas"] for s in summaries]
     per_member = {}
@@ -661,6 +684,7 @@ def _merge_summaries(systems, settings, recipe, summaries, wall, workers) -> dic
     for spec, s in zip(job_specs, summaries):
         scenes.setdefault(spec["system"], s["scene"])
     summary = dict(
+        format_version=FORMAT_VERSION,
         hsjax_version=__version__,
         study=dict(recipe["study"], workers=int(workers)),
         settings=settings,
@@ -688,24 +712,30 @@ def _merge_summaries(systems, settings, recipe, summaries, wall, workers) -> dic
     return summary
 
 
-def _write_table_csv(out_dir, table):
+def write_size_scan_csv(path, table):
+    """``size_scan.csv``: one row per system of a size scan's table."""
     rows = []
     for row in table:
         st = row["bulk_packing_fraction"]
         passes = row.get("passes")
-        rows.append([row["n"], f"{row['diameter']:.6g}", st["count"], f"{st['mean']:.6g}", f"{st['std']:.6g}",
-                     f"{st['sem']:.6g}", "" if passes is None else " ".join(str(p) for p in passes)])
-    io_lib.write_csv(os.path.join(out_dir, "size_scan.csv"),
+        cells = ["" if st[k] is None else f"{st[k]:.6g}" for k in ("mean", "std", "sem")]  # empty: undefined
+        rows.append([row["n"], f"{row['diameter']:.6g}", st["count"], *cells,
+                     "" if passes is None else " ".join(str(p) for p in passes)])
+    io_lib.write_csv(path,
                      ["n", "diameter", "members", "bulk_packing_fraction_mean", "bulk_packing_fraction_std",
                       "bulk_packing_fraction_sem", "passes"], rows)
 
 
-def _write_grouped_outputs(out_dir, result, runs, specs):
+def _write_grouped_outputs(folder, result, runs, specs):
     """Top-level outputs of a grouped scan in the padded layout's format (members padded to N_max
-    with an ``active`` mask), so readers of ``final.*`` need not know the layout."""
+    with an ``active`` mask), so readers of ``final.*`` need not know the layout; staged in the
+    scan's :class:`~hsjax.outputs.RunFolder`."""
+    from . import outputs
     from . import protocols as protocols_lib
     from . import trajectory
     from .jobs import _atomic
+
+    stage = folder.stage
 
     n_max = max(n for n, _ in result.systems)
     batch = len(result.members)
@@ -729,14 +759,13 @@ def _write_grouped_outputs(out_dir, result, runs, specs):
         sweeps[rows] = run.done
     scene = result.jobs[0].ensemble.scene
     final = positions.astype(np.asarray(result.jobs[0].ensemble.state.positions).dtype)
-    io_lib.write_npz(os.path.join(out_dir, "final.npz"), positions=final,
-                     diameters=np.array([d for _, d in result.systems]), box=box,
-                     periodic=np.asarray(scene.periodic), active=active, member_diameters=diameters,
-                     members=np.asarray(result.members))
+    outputs.write_final(stage("final.npz"), final, diameters, box, np.asarray(scene.periodic), active,
+                        groups=np.asarray(result.members),
+                        labels=[f"N={int(n)} d={float(d):g}" for n, d in result.systems])
     members = np.arange(batch)
-    _atomic(os.path.join(out_dir, "final.gsd"), lambda p: trajectory.write_gsd(
+    _atomic(stage("final.gsd"), lambda p: trajectory.write_gsd(
         p, final, diameters, box, active=active, masses=masses, sweeps=sweeps, members=members, energies=energies))
-    _atomic(os.path.join(out_dir, "final.xyz"), lambda p: trajectory.write_xyz(
+    _atomic(stage("final.xyz"), lambda p: trajectory.write_xyz(
         p, final, diameters, box, periodic=scene.periodic, active=active, sweeps=sweeps, members=members,
         energies=energies))
     kinds = [p.kind for p in specs]
@@ -747,10 +776,10 @@ def _write_grouped_outputs(out_dir, result, runs, specs):
             row[2] = int(job.members[int(row[2])])
             rows.append(row)
     rows.sort(key=lambda r: (int(r[0]), int(r[3]), int(r[2])))  # protocol, sweep, member
-    io_lib.write_csv(os.path.join(out_dir, "trace.csv"),
+    io_lib.write_csv(stage("trace.csv"),
                      ["protocol", "kind", "member", "sweep", "potential_energy", "acceptance", "z_min", "z_max"], rows)
-    _write_table_csv(out_dir, result.table)
-    io_lib.write_json(os.path.join(out_dir, "summary.json"), result.summary)
+    write_size_scan_csv(stage("size_scan.csv"), result.table)
+    io_lib.write_json(stage("summary.json"), result.summary)
 
 
 def resume_size_scan(run_dir, *, progress: bool = True, checkpoint_every: Optional[int] = None,
@@ -827,7 +856,8 @@ class ScheduleSweepResult:
 def schedule_sweep(scene, schedules: Sequence, *, replicas: int = 1, seed: int = 0,
                    init: Optional[InitSpec] = None, before: Sequence = (), quench: int = 0,
                    chunk: int = 500, out_dir: Optional[str] = None, progress: bool = False,
-                   trace_every: int = 100, checkpoint_every: int = 0, chunk_hook=None) -> ScheduleSweepResult:
+                   trace_every: int = 100, checkpoint_every: int = 0, chunk_hook=None,
+                   overwrite: bool = False) -> ScheduleSweepResult:
     """K temperature schedules x R replicas as one ensemble; per-schedule final packing fraction.
 
     Args:
@@ -840,7 +870,8 @@ def schedule_sweep(scene, schedules: Sequence, *, replicas: int = 1, seed: int =
         quench: athermal sweeps appended to every schedule (T* = 0; the packing fraction is then
             that of a mechanically settled bed).
         chunk: anneal chunk length; out_dir, progress, trace_every, checkpoint_every, chunk_hook:
-            as :func:`hsjax.jobs.execute`.
+            as :func:`hsjax.jobs.execute`; overwrite: remove another run's files from
+            ``out_dir`` first.
     """
     from . import jobs
 
@@ -858,7 +889,7 @@ def schedule_sweep(scene, schedules: Sequence, *, replicas: int = 1, seed: int =
     spec = RunSpec(scene=scene, init=init or InitSpec("random", {}), protocols=specs, seed=seed,
                    replicas=len(parsed) * int(replicas))
     summary = jobs.execute(spec, out_dir, progress=progress, trace_every=trace_every,
-                           checkpoint_every=checkpoint_every, chunk_hook=chunk_hook)
+                           checkpoint_every=checkpoint_every, chunk_hook=chunk_hook, overwrite=overwrite)
     anneal = [p for p in summary["protocols"] if p["kind"] == "anneal"][-1]
     members = np.asarray(anneal["schedule_of_member"])
     return ScheduleSweepResult(summary=summary, schedules=parsed, members=members,

@@ -22,6 +22,7 @@ import pytest
 from hsjax import checkpoint, jobs
 from hsjax.cli import main
 from hsjax.config import load_scene_file
+from hsjax.io import OutputError
 
 SCENE = """
 n = 120
@@ -303,7 +304,7 @@ def test_checkpoint_of_another_scene_is_refused(checkpointed, folder, tmp_path, 
         jobs.resume(checkpointed, replicas=3, progress=False)
     # a fresh run into a folder that holds checkpoints would mix two runs: refused
     spec = load_scene_file(folder / "scene.toml")
-    with pytest.raises(checkpoint.CheckpointError, match="already holds checkpoints"):
+    with pytest.raises(OutputError, match="already holds a run .*checkpoints.*hsjax run --resume"):
         jobs.execute(spec, str(checkpointed), progress=False, checkpoint_every=100)
     empty = tmp_path / "nothing"
     empty.mkdir()

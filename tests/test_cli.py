@@ -42,7 +42,9 @@ def test_run_scene_file_writes_the_contract(tmp_path, capsys):
         assert (out / name).exists(), name
     with np.load(out / "final.npz") as final:
         assert final["positions"].shape == (2, 120, 3)
-        assert final["diameters"].shape == (120,) and final["box"].shape == (3,)
+        # the run-folder contract: every member's own diameters, and the format's version
+        assert final["diameters"].shape == (2, 120) and final["box"].shape == (3,)
+        assert int(final["format_version"]) == 1 and final["active"].all()
     with np.load(out / "samples.npz") as samples:
         assert samples["positions"].shape == (2, 2, 120, 3)
     header = (out / "trace.csv").read_text().splitlines()[0]

@@ -17,6 +17,7 @@ import pytest
 from hsjax import initial, jobs, protocols, rng, run, studies, trajectory
 from hsjax.checkpoint import CheckpointError
 from hsjax.cli import main
+from hsjax.io import OutputError
 from hsjax.scene import Scene
 
 BOX = (1.5, 1.5, 3.0)
@@ -101,7 +102,7 @@ def test_grouped_outputs_merge_the_systems(grouped):
     for s, (n, d) in enumerate(SYSTEMS):
         rows = result.system_members(s)
         assert np.array_equal(final["positions"][rows][:, :n], result.final_positions(s).astype(np.float32))
-        assert np.allclose(final["member_diameters"][rows][:, :n], d)
+        assert np.allclose(final["diameters"][rows][:, :n], d)
     assert [j.folder for j in result.jobs] == ["system_00_n20", "system_01_n60_r0-0", "system_01_n60_r1-1",
                                                "system_02_n30"]
     for job in result.jobs:
@@ -115,7 +116,7 @@ def test_grouped_outputs_merge_the_systems(grouped):
     for b, frame in enumerate(frames):
         n = final["active"][b].sum()
         assert np.allclose(frame["positions"], final["positions"][b, :n], atol=1e-5)
-        assert np.allclose(frame["diameters"], final["member_diameters"][b, :n])
+        assert np.allclose(frame["diameters"], final["diameters"][b, :n])
     rows = [line.split(",") for line in (out / "trace.csv").read_text().splitlines()[1:]]
     assert sorted({int(r[2]) for r in rows}) == list(range(6))
     table = (out / "size_scan.csv").read_text().splitlines()
@@ -146,7 +147,7 @@ def test_interrupted_grouped_scan_resumes_bit_identically(tmp_path, grouped, wor
         assert not (out / studies.system_folder(0, 20) / "checkpoints").exists()
     else:  # the other worker ran jobs too (finished, or stopped through the shared event)
         assert len(started) >= 2
-    with pytest.raises(CheckpointError, match="already holds checkpoints"):
+    with pytest.raises(OutputError, match="already holds a run .*hsjax run --resume"):
         _scan(out_dir=str(out), checkpoint_every=50)
     assert main(["run", "--resume", str(out), "--no-progress", "--json"]) == 0
     final = np.load(out / "final.npz")

@@ -109,7 +109,9 @@ def test_padded_ensemble_validation():
 def test_group_statistics():
     stats = studies.group_statistics([0.5, 0.7, None, 0.6, float("nan")], [0, 0, 1, 1, 1], 2)
     assert stats[0]["mean"] == pytest.approx(0.6) and stats[0]["std"] == pytest.approx(np.std([0.5, 0.7], ddof=1))
-    assert stats[1]["count"] == 1 and np.isnan(stats[1]["std"])
+    # one defined value: no spread, and the reason beside the undefined std (strict JSON)
+    assert stats[1]["count"] == 1 and stats[1]["std"] is None and stats[1]["sem"] is None
+    assert "one member" in stats[1]["note"] and stats[1]["mean"] == pytest.approx(0.6)
 
 
 def test_anneal_command_sweeps_schedules_in_one_ensemble(tmp_path, capsys):
