@@ -52,24 +52,27 @@ import numpy as np
 import optax
 
 __all__ = [
+    "MAX_SWEEPS",
+    "SCHEDULE_KINDS",
+    "THESIS_STAGE_LENGTHS",
+    "THESIS_TEMPERATURES",
     "Schedule",
     "ScheduleError",
-    "THESIS_TEMPERATURES",
-    "THESIS_STAGE_LENGTHS",
-    "SCHEDULE_KINDS",
-    "thesis",
-    "stages",
-    "exponential",
-    "cosine",
-    "linear",
-    "piecewise",
-    "constant",
-    "join",
-    "from_dict",
-    "parse",
-    "member_table",
-    "temperature_from_beta",
     "beta_from_temperature",
+    "check_equal_lengths",
+    "constant",
+    "cosine",
+    "exponential",
+    "from_dict",
+    "join",
+    "linear",
+    "member_table",
+    "parse",
+    "parse_spec",
+    "piecewise",
+    "stages",
+    "temperature_from_beta",
+    "thesis",
 ]
 
 THESIS_TEMPERATURES = (15.81, 1.58, 0.158, 0.0158, 0.00316, 0.00211)
@@ -77,6 +80,8 @@ THESIS_STAGE_LENGTHS = (120_000, 160_000, 160_000, 120_000, 120_000)
 THESIS_DENSITY = 1.2334  # g/cm^3, implied by the thesis's Table 4.2 (seed-spec 1.4, 9.2)
 INCH = 0.0254  # m
 STANDARD_GRAVITY = 9.8  # m/s^2, the thesis's g
+# The ensemble's sweep counter is int32 (hsjax.state), so no schedule may be longer.
+MAX_SWEEPS = 2**31 - 1
 
 SCHEDULE_KINDS = {
     "thesis": {"stage_lengths", "hot_fraction", "scale", "temperatures"},
@@ -99,6 +104,8 @@ def _sweeps(name, value) -> int:
         value = int(value)
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
         raise ScheduleError(f"{name}: expected an integer >= 1, got {value!r}")
+    if value > MAX_SWEEPS:
+        raise ScheduleError(f"{name}: must be <= {MAX_SWEEPS} (the sweep counter is int32), got {value}")
     return int(value)
 
 
@@ -227,7 +234,15 @@ def _stage_table(schedule):
     return [t for t, _ in pairs], [n for _, n in pairs]
 
 
+def _check_total(kind, num_sweeps) -> int:
+    if num_sweeps > MAX_SWEEPS:
+        raise ScheduleError(f"schedule ({kind}): {num_sweeps} sweeps in all, more than {MAX_SWEEPS} (the "
+                            "sweep counter is int32)")
+    return int(num_sweeps)
+
+
 def _make(kind, num_sweeps, **params) -> Schedule:
+    num_sweeps = _check_total(kind, num_sweeps)
     items = tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in params.items()))
     return Schedule(kind=kind, params=items, num_sweeps=int(num_sweeps))
 
@@ -252,8 +267,9 @@ def thesis(stage_lengths: Sequence[int] = THESIS_STAGE_LENGTHS, *, hot_fraction:
                             f"first temperature), got {len(stage_lengths)}")
     lengths = [_sweeps(f"stage_lengths[{i}]", n) for i, n in enumerate(stage_lengths)]
     scale = _temperature("scale", scale, positive=True)
-    if not 0.0 <= float(hot_fraction) < 1.0:
-        raise ScheduleError(f"hot_fraction: must be in [0, 1), got {hot_fraction!r}")
+    if (isinstance(hot_fraction, bool) or not isinstance(hot_fraction, (int, float, np.integer, np.floating))
+            or not 0.0 <= float(hot_fraction) < 1.0):
+        raise ScheduleError(f"hot_fraction: must be a number in [0, 1), got {hot_fraction!r}")
     total = sum(max(1, int(round(n * scale))) for n in lengths)
     return _make("thesis", total, stage_lengths=lengths, hot_fraction=float(hot_fraction),
                  scale=scale, temperatures=temps)
@@ -298,11 +314,20 @@ def piecewise(start: float, sweeps: int, boundaries: Sequence[int], scales: Sequ
     sweeps = _sweeps("sweeps", sweeps)
     if len(boundaries) != len(scales):
         raise ScheduleError("boundaries: expected as many boundaries as scales")
-    b = [int(v) for v in boundaries]
+    b = [_boundary(f"boundaries[{i}]", v) for i, v in enumerate(boundaries)]
     if any(v < 0 or v >= sweeps for v in b) or b != sorted(b):
         raise ScheduleError(f"boundaries: expected increasing sweeps in [0, {sweeps}), got {list(boundaries)}")
     s = [_temperature(f"scales[{i}]", v) for i, v in enumerate(scales)]
     return _make("piecewise", sweeps, start=start, sweeps=sweeps, boundaries=b, scales=s)
+
+
+def _boundary(name, value) -> int:
+    """A sweep index: a whole number (1.5 is refused, not truncated)."""
+    if isinstance(value, float) and value.is_integer():
+        value = int(value)
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ScheduleError(f"{name}: expected a whole sweep number, got {value!r}")
+    return int(value)
 
 
 def constant(value: float, sweeps: int) -> Schedule:
@@ -317,7 +342,7 @@ def join(parts: Sequence[Schedule]) -> Schedule:
     if not parts:
         raise ScheduleError("parts: expected at least one schedule")
     return Schedule(kind="join", params=(("parts", tuple(parts)),),
-                    num_sweeps=sum(p.num_sweeps for p in parts))
+                    num_sweeps=_check_total("join", sum(p.num_sweeps for p in parts)))
 
 
 _BUILDERS = dict(thesis=thesis, stages=stages, exponential=exponential, cosine=cosine, linear=linear,
@@ -355,12 +380,26 @@ def parse(text: str) -> Schedule:
     Examples: ``thesis``, ``thesis:scale=0.01``, ``exponential:start=15.81,end=0.00211,sweeps=20000``,
     ``stages:temperatures=1;0.1;0.01,lengths=1000;1000;2000``, or a JSON object.
     """
+    return from_dict(parse_spec(text))
+
+
+def parse_spec(text: str) -> dict:
+    """The ``{"kind": ..., parameters}`` table that :func:`parse` builds its schedule from.
+
+    The command line needs it to see which parameters a schedule names itself (``--scale`` only
+    fills in a thesis schedule's scale where the schedule gives none).
+    """
+    if not isinstance(text, str):
+        raise ScheduleError(f"schedule: expected a string KIND[:key=value,...], got {text!r}")
     text = text.strip()
     if text.startswith("{"):
         try:
-            return from_dict(json.loads(text))
+            spec = json.loads(text)
         except json.JSONDecodeError as exc:
             raise ScheduleError(f"schedule {text!r}: not valid JSON ({exc})") from None
+        if not isinstance(spec, dict):
+            raise ScheduleError(f"schedule {text!r}: expected a JSON object with a 'kind'")
+        return spec
     kind, _, rest = text.partition(":")
     spec = {"kind": kind.strip()}
     if rest.strip():
@@ -369,7 +408,7 @@ def parse(text: str) -> Schedule:
             if not eq:
                 raise ScheduleError(f"schedule {text!r}: expected key=value, got {item!r}")
             spec[key.strip()] = _parse_value(key.strip(), value.strip(), text)
-    return from_dict(spec)
+    return spec
 
 
 def _parse_value(key, value, text):
@@ -378,14 +417,32 @@ def _parse_value(key, value, text):
             f = float(v)
         except ValueError:
             raise ScheduleError(f"schedule {text!r}: {key} must be a number, got {v!r}") from None
-        return int(f) if f.is_integer() and key in ("sweeps",) else f
+        # counts stay floats unless whole, so the builders refuse 1.5 instead of truncating it
+        return int(f) if f.is_integer() and key in COUNT_KEYS else f
 
     if ";" in value or key in ("temperatures", "lengths", "stage_lengths", "boundaries", "scales"):
-        values = [number(v) for v in value.split(";") if v]
-        if key in ("lengths", "stage_lengths", "boundaries"):
-            values = [int(v) for v in values]
-        return values
+        return [number(v) for v in value.split(";") if v]
     return number(value)
+
+
+# Parameters that count sweeps (integers); the others are temperatures, scales and fractions.
+COUNT_KEYS = ("sweeps", "lengths", "stage_lengths", "boundaries")
+
+
+def check_equal_lengths(schedules: Sequence[Schedule], name: str = "schedules", hint: str = "") -> None:
+    """Refuse schedules of unequal lengths for one anneal.
+
+    One anneal runs every member for one number of sweeps; a shorter schedule would have to be
+    padded with made-up temperatures, so this is the one rule the scene file and the command line
+    share. ``name`` is what the message calls the schedules; ``hint`` says how to make them equal.
+
+    Raises:
+        ScheduleError: naming every schedule and its length.
+    """
+    if len({s.num_sweeps for s in schedules}) > 1:
+        raise ScheduleError(f"{name}: the schedules of one anneal must have equal lengths, got "
+                            + ", ".join(f"{s.label} = {s.num_sweeps} sweeps" for s in schedules)
+                            + (f"; {hint}" if hint else ""))
 
 
 # --------------------------------------------------------------------------- tables
