@@ -54,8 +54,25 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
 
 from .scene import Scene, SceneError
 
-__all__ = ["ConfigError", "RunSpec", "InitSpec", "ProtocolSpec", "load_scene_file", "parse_config",
-           "PROTOCOL_KINDS", "INIT_METHODS", "spec_to_dict", "scene_from_dict", "check_protocols"]
+__all__ = [
+    "INIT_METHODS",
+    "MAX_COUNT",
+    "MAX_SEED",
+    "PROTOCOL_KINDS",
+    "ConfigError",
+    "InitSpec",
+    "ProtocolSpec",
+    "RunSpec",
+    "check_integer",
+    "check_number",
+    "check_protocols",
+    "check_seed",
+    "check_settling_keys",
+    "load_scene_file",
+    "parse_config",
+    "scene_from_dict",
+    "spec_to_dict",
+]
 
 SCENE_KEYS = {
     "n", "box", "diameter", "diameters", "periodic", "ceiling", "gravity", "gravity_strength",
@@ -81,6 +98,15 @@ PROTOCOL_KINDS = {
     "anneal": {"schedule", "schedules", "chunk"},
     "sample": {"sweeps", "equilibrate", "every"},
 }
+
+
+# Sweep counts, pass caps and windows are int32 inside the jitted scan (the sweep counter and the
+# pour monitor), so a larger count would overflow after compiling instead of being refused here.
+MAX_COUNT = 2**31 - 1
+# The largest integer a TOML file can hold; jax.random.key takes any seed in [0, 2**64).
+MAX_SEED = 2**63 - 1
+# Which settling keys each pour criterion reads (the others would be accepted and ignored).
+CRITERION_KEYS = {"plateau": {"window", "tolerance"}, "thesis": {"eps", "fortran_mean"}, "passes": set()}
 
 
 class ConfigError(ValueError):
@@ -115,12 +141,19 @@ class RunSpec:
     source: Optional[str] = None
 
 
-def _int(key, value, low=0):
+def _int(key, value, low=0, high=MAX_COUNT):
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
         raise ConfigError(f"{key}: expected an integer >= {low}, got {value!r}")
     if value < low:
         raise ConfigError(f"{key}: must be >= {low}, got {value}")
+    if value > high:
+        raise ConfigError(f"{key}: must be <= {high}, got {value}")
     return int(value)
+
+
+def check_seed(key, value) -> int:
+    """The seed rule of scene files and of every command's ``--seed``: an integer in [0, 2**63)."""
+    return _int(key, value, low=0, high=MAX_SEED)
 
 
 def _number(key, value, low=0.0, strict=False):
@@ -132,6 +165,44 @@ def _number(key, value, low=0.0, strict=False):
     if value < low or (strict and value == low):
         raise ConfigError(f"{key}: must be {'>' if strict else '>='} {low:g}, got {value:g}")
     return value
+
+
+# The validators the command line shares with the scene-file reader (one rule for both).
+check_integer = _int
+check_number = _number
+
+
+def check_settling_keys(kind: str, options: dict, name=None) -> None:
+    """Refuse settling keys that a pour or shake would accept and ignore.
+
+    A pour reads ``window`` and ``tolerance`` only under the plateau criterion, ``eps`` and
+    ``fortran_mean`` only under the thesis one, and none of them with ``criterion = "passes"``; a
+    shake with a fixed ``passes`` per cycle reads none of the settling keys, and ``patience`` and
+    ``min_rise`` act only with ``stop_when_stalled``. Shared by the scene file and the command
+    line, where ``name(key)`` spells a key as the user wrote it (``protocol[0].eps``, ``--eps``).
+
+    Raises:
+        ConfigError: naming the first ignored key and why it would be ignored.
+    """
+    name = name or (lambda key: key)
+    if kind == "shake" and "passes" in options:
+        for key in ("criterion", "window", "tolerance", "eps", "fortran_mean", "max_sweeps"):
+            if key in options:
+                raise ConfigError(f"{name(key)}: a shake with {name('passes')} runs exactly that many passes "
+                                  "per cycle and settles by no criterion, so this would be ignored; drop one "
+                                  "of the two")
+    else:
+        criterion = options.get("criterion", POUR_DEFAULTS["criterion"])
+        for key in ("window", "tolerance", "eps", "fortran_mean"):
+            if key in options and key not in CRITERION_KEYS.get(criterion, {key}):
+                users = [c for c, keys in CRITERION_KEYS.items() if key in keys]
+                raise ConfigError(f"{name(key)}: only the {users[0]!r} criterion reads it; this {kind} settles "
+                                  f"by the {criterion!r} criterion ({name('criterion')}), which would ignore it")
+    if kind == "shake" and not options.get("stop_when_stalled", False):
+        for key in ("patience", "min_rise"):
+            if key in options:
+                raise ConfigError(f"{name(key)}: acts only with {name('stop_when_stalled')} (stop a member once "
+                                  "its packing fraction stops rising); without it this would be ignored")
 
 
 def _check_protocol(index: int, entry) -> ProtocolSpec:
@@ -161,6 +232,8 @@ def _check_protocol(index: int, entry) -> ProtocolSpec:
         if "stop_when_stalled" in options and not isinstance(options["stop_when_stalled"], bool):
             raise ConfigError(f"{where}.stop_when_stalled: expected true or false, got "
                               f"{options['stop_when_stalled']!r}")
+    if kind in ("pour", "shake"):
+        check_settling_keys(kind, options, name=lambda key: f"{where}.{key}")
     elif kind == "anneal":
         from . import schedules as schedules_lib
 
@@ -176,9 +249,12 @@ def _check_protocol(index: int, entry) -> ProtocolSpec:
                 parsed.append(schedules_lib.from_dict(item))
             except schedules_lib.ScheduleError as exc:
                 raise ConfigError(f"{where}.schedules[{k}]: {exc}") from None
-        if len({p.num_sweeps for p in parsed}) != 1:
-            raise ConfigError(f"{where}.schedules: the schedules of one anneal must have equal lengths, got "
-                              + ", ".join(f"{p.label} = {p.num_sweeps} sweeps" for p in parsed))
+        try:
+            schedules_lib.check_equal_lengths(
+                parsed, name=f"{where}.schedules",
+                hint="give each the same number of sweeps (sweeps = ..., or scale for thesis and stages)")
+        except schedules_lib.ScheduleError as exc:
+            raise ConfigError(str(exc)) from None
         options["schedules"] = [p.to_dict() for p in parsed]
         if "chunk" in options:
             options["chunk"] = _int(f"{where}.chunk", options["chunk"], low=1)
@@ -213,6 +289,9 @@ def parse_config(data: dict, source: Optional[str] = None) -> RunSpec:
     for key in ("n", "box"):
         if key not in data:
             raise ConfigError(f"{key}: missing (required)")
+    # sphere indices are int32 (neighbour lists), and the cap keeps a huge n from allocating its
+    # per-sphere arrays before the scene's own "does it fit the box" check refuses it
+    _int("n", data["n"], low=1)
     scene_args = {k: v for k, v in data.items() if k in SCENE_KEYS and k not in ("n", "box")}
     if "periodic" in scene_args and not isinstance(scene_args["periodic"], list):
         raise ConfigError(f"periodic: expected a list of three booleans, got {scene_args['periodic']!r}")
@@ -225,7 +304,7 @@ def parse_config(data: dict, source: Optional[str] = None) -> RunSpec:
         raise ConfigError(str(exc)) from None
     except TypeError as exc:
         raise ConfigError(f"scene: {exc}") from None
-    seed = _int("seed", data.get("seed", 0), low=0)
+    seed = check_seed("seed", data.get("seed", 0))
     replicas = _int("replicas", data.get("replicas", 1), low=1)
 
     init = data.get("init", {"method": "random"})
@@ -273,6 +352,15 @@ def check_protocols(scene, specs) -> None:
         if spec.kind in ("pour", "shake") and (not scene.has_gravity or not scene.has_floor):
             raise ConfigError(f"protocol[{i}].kind: '{spec.kind}' needs gravity = true and a floor "
                               "(periodic z = false)")
+        fixed_passes = spec.options.get("criterion") == "passes" or "passes" in spec.options
+        if spec.kind in ("pour", "shake") and float(scene.gravity_strength) == 0 and not fixed_passes:
+            # The settling criteria watch the potential energy m g z fall. With g = 0 it is zero
+            # throughout: the thesis ratio 0 / 0 never converges (the pour runs to its cap) and
+            # the plateau test "converges" on a flat zero after two windows, settled or not.
+            raise ConfigError(f"protocol[{i}].kind: '{spec.kind}' settles the bed by its falling potential "
+                              "energy, but gravity_strength = 0 makes that energy zero, so the criterion "
+                              "cannot tell a settled bed; use kind = 'sample' (a fixed number of sweeps) or "
+                              + ("passes = N per cycle" if spec.kind == "shake" else "criterion = 'passes'"))
         if spec.kind == "shake" and scene.has_ceiling:
             raise ConfigError(f"protocol[{i}].kind: 'shake' lifts every sphere and needs a free top; the scene "
                               f"has a ceiling at {float(scene.ceiling_height):g} (set ceiling = false)")
