@@ -21,30 +21,72 @@ import json
 import os
 import sys
 
-__all__ = ["main", "build_parser"]
+__all__ = ["build_parser", "main"]
 
 
-def _positive_int(name):
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose every error is one line ``hsjax: error: ...`` with exit status 2.
+
+    argparse's own error prints the usage block first and names the subcommand (``hsjax pour:
+    error:``); the module contract is one line, the same for every input error.
+    """
+
+    def error(self, message):
+        self.exit(2, "hsjax: error: " + " ".join(str(message).split()) + "\n")
+
+
+def _number_text(text, kind):
+    """``text`` as an ``int`` or ``float``: the lexical step only, the range is the validator's."""
+    try:
+        return kind(text)
+    except ValueError:
+        expected = "an integer" if kind is int else "a number"
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+
+
+def _validated(flag, kind, check, **bounds):
+    """An argparse type: parse ``kind``, then apply the scene-file reader's own ``check`` (so the
+    command line and scene files accept the same values). argparse prefixes ``argument FLAG:``."""
+
     def parse(text):
+        from .config import ConfigError
+
+        value = _number_text(text, kind)
         try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: expected an integer >= 1, got {text!r}") from None
-        if value < 1:
-            raise argparse.ArgumentTypeError(f"{name}: must be >= 1, got {value}")
-        return value
+            return check(flag, value, **bounds)
+        except ConfigError as exc:
+            raise argparse.ArgumentTypeError(str(exc).removeprefix(f"{flag}: ")) from None
 
     return parse
 
 
+def _count(flag, low=1):
+    """A count with the scene files' rule for counts: an integer in [low, 2**31 - 1]."""
+    from .config import check_integer
+
+    return _validated(flag, int, check_integer, low=low)
+
+
+def _seed(flag):
+    """A seed with the scene files' rule (:func:`hsjax.config.check_seed`)."""
+    from .config import check_seed
+
+    return _validated(flag, int, check_seed)
+
+
+def _setting(flag, strict=False):
+    """A non-negative (``strict``: positive) finite number with the scene files' rule."""
+    from .config import check_number
+
+    return _validated(flag, float, check_number, low=0.0, strict=strict)
+
+
 def _nonnegative_float(name):
+    """A finite number >= 0: the lexical pre-check of a scene length (the scene refines it)."""
     def parse(text):
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: expected a number, got {text!r}") from None
+        value = _number_text(text, float)
         if not (value >= 0 and value != float("inf")):
-            raise argparse.ArgumentTypeError(f"{name}: must be a finite number >= 0, got {text}")
+            raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
         return value
 
     return parse
@@ -54,30 +96,22 @@ def _positive_float(name):
     def parse(text):
         value = _nonnegative_float(name)(text)
         if value == 0:
-            raise argparse.ArgumentTypeError(f"{name}: must be > 0, got {text}")
-        return value
-
-    return parse
-
-
-def _nonnegative_int(name):
-    def parse(text):
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: expected an integer >= 0, got {text!r}") from None
-        if value < 0:
-            raise argparse.ArgumentTypeError(f"{name}: must be >= 0, got {value}")
+            raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
         return value
 
     return parse
 
 
 DEFAULT_CHECKPOINT_EVERY = 10000
+DEFAULT_TRACE_EVERY = 100
+SHAKE_CYCLE_MAX_SWEEPS = 40_000  # the thesis's cap per shake cycle
+SCAN_MAX_SWEEPS = 44_000  # a size scan's pour cap: the 1000-sphere bed needs a little over 40,000
+NEIGHBOUR_LIST_HELP = ("how trials find the spheres they may hit: a Verlet list, none (all pairs; "
+                       "sequential only) or auto (all pairs for small hot or batched scenes)")
 
 
 def _add_scene_args(parser, *, n, diameter, box, temperature=True):
-    parser.add_argument("--n", type=_positive_int("--n"), default=n, help="number of spheres")
+    parser.add_argument("--n", type=_count("--n"), default=n, help="number of spheres")
     parser.add_argument("--diameter", type=_nonnegative_float("--diameter"), default=diameter)
     parser.add_argument("--box", type=_nonnegative_float("--box"), nargs=3, default=list(box),
                         metavar=("LX", "LY", "H"))
@@ -85,77 +119,70 @@ def _add_scene_args(parser, *, n, diameter, box, temperature=True):
                         help="trial half-side delta (default d/6)")
     if temperature:
         parser.add_argument("--temperature", type=_nonnegative_float("--temperature"), default=0.0)
-    parser.add_argument("--replicas", type=_positive_int("--replicas"), default=1)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--replicas", type=_count("--replicas"), default=1)
+    parser.add_argument("--seed", type=_seed("--seed"), default=0, help="an integer in [0, 2**63)")
     parser.add_argument("--strategy", choices=("sequential", "checkerboard"), default="sequential")
     parser.add_argument("--dtype", choices=("float32", "float64"), default="float32")
     parser.add_argument("--neighbour-list", choices=("auto", "verlet", "all_pairs"), default="auto",
-                        help="how trials find the spheres they may hit: a Verlet list, none (all pairs; "
-                             "sequential only) or auto (all pairs for small hot or batched scenes)")
+                        help=NEIGHBOUR_LIST_HELP)
 
 
 def _add_pour_args(parser, max_sweeps=None):
+    """The settling flags. Their defaults are None so that only a flag the user gave can be
+    refused where it would not act (the library's defaults are :data:`hsjax.config.POUR_DEFAULTS`)."""
     from .config import POUR_DEFAULTS
 
     max_sweeps = POUR_DEFAULTS["max_sweeps"] if max_sweeps is None else max_sweeps
-    parser.add_argument("--max-sweeps", type=_positive_int("--max-sweeps"), default=max_sweeps,
-                        help="pour pass cap")
-    parser.add_argument("--criterion", choices=("plateau", "thesis"), default="plateau")
-    parser.add_argument("--window", type=_positive_int("--window"), default=POUR_DEFAULTS["window"])
-    parser.add_argument("--tolerance", type=_nonnegative_float("--tolerance"), default=POUR_DEFAULTS["tolerance"],
-                        help="plateau: allowed mean drop per sphere per window [d]")
-    parser.add_argument("--eps", type=_nonnegative_float("--eps"), default=1e-6,
-                        help="thesis criterion tolerance on the running-mean ratio")
+    parser.add_argument("--max-sweeps", type=_count("--max-sweeps"), default=None,
+                        help=f"pour pass cap (default {max_sweeps})")
+    parser.add_argument("--criterion", choices=("plateau", "thesis", "passes"), default=None,
+                        help="plateau (default), thesis (running-mean ratio) or passes (exactly "
+                        "--max-sweeps passes)")
+    parser.add_argument("--window", type=_count("--window"), default=None,
+                        help=f"plateau: sweeps per block mean (default {POUR_DEFAULTS['window']})")
+    parser.add_argument("--tolerance", type=_setting("--tolerance"), default=None,
+                        help="plateau: allowed mean drop per sphere per window [d] (default "
+                        f"{POUR_DEFAULTS['tolerance']:g})")
+    parser.add_argument("--eps", type=_setting("--eps"), default=None,
+                        help=f"thesis criterion tolerance on the running-mean ratio (default {POUR_DEFAULTS['eps']:g})")
 
 
 def _add_outputs(parser):
     parser.add_argument("--out", default=None, help="write final.npz, trace.csv, summary.json, GSD and "
                         "XYZ files here")
-    parser.add_argument("--checkpoint-every", type=_nonnegative_int("--checkpoint-every"),
-                        default=DEFAULT_CHECKPOINT_EVERY,
-                        help="checkpoint every this many sweeps (with --out; 0: never); continue with "
-                        "hsjax run --resume OUT")
+    parser.add_argument("--checkpoint-every", type=_count("--checkpoint-every", low=0),
+                        default=None,
+                        help=f"checkpoint every this many sweeps (needs --out; default {DEFAULT_CHECKPOINT_EVERY}; "
+                        "0: never); continue with hsjax run --resume OUT")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.add_argument("--no-progress", action="store_true")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="hsjax", description=__doc__.split("\n\n")[0])
+    parser = _Parser(prog="hsjax", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
     pour = sub.add_parser("pour", help="pour the thesis's default scene (N = 1000, d = 0.3, "
                           "3 x 3 floor, height 5, delta = d/6, athermal) until it settles")
-    pour.add_argument("--n", type=_positive_int("--n"), default=1000, help="number of spheres")
-    pour.add_argument("--diameter", type=_nonnegative_float("--diameter"), default=0.3)
-    pour.add_argument("--box", type=_nonnegative_float("--box"), nargs=3, default=[3.0, 3.0, 5.0],
-                      metavar=("LX", "LY", "H"))
-    pour.add_argument("--max-move", type=_nonnegative_float("--max-move"), default=None,
-                      help="trial half-side delta (default d/6)")
-    pour.add_argument("--temperature", type=_nonnegative_float("--temperature"), default=0.0)
-    pour.add_argument("--replicas", type=_positive_int("--replicas"), default=1)
-    pour.add_argument("--seed", type=int, default=0)
+    _add_scene_args(pour, n=1000, diameter=0.3, box=(3.0, 3.0, 5.0))
     _add_pour_args(pour)
-    pour.add_argument("--strategy", choices=("sequential", "checkerboard"), default="sequential")
-    pour.add_argument("--dtype", choices=("float32", "float64"), default="float32")
-    pour.add_argument("--neighbour-list", choices=("auto", "verlet", "all_pairs"), default="auto",
-                      help="how trials find the spheres they may hit: a Verlet list, none (all pairs; "
-                           "sequential only) or auto (all pairs for small hot or batched scenes)")
     _add_outputs(pour)
 
     shake = sub.add_parser("shake", help="pour the thesis's scene, then shake it: every cycle lifts all "
                            "spheres by the amplitude and resettles them (thesis: 10 cycles, d/6)")
     _add_scene_args(shake, n=1000, diameter=0.3, box=(3.0, 3.0, 5.0))
-    shake.add_argument("--cycles", type=_positive_int("--cycles"), default=10)
-    shake.add_argument("--amplitude", type=_positive_float("--amplitude"), default=1.0 / 6.0,
+    shake.add_argument("--cycles", type=_count("--cycles"), default=10)
+    shake.add_argument("--amplitude", type=_setting("--amplitude", strict=True), default=1.0 / 6.0,
                        help="lift per cycle in diameters (default 1/6; the thesis used 1/6 to 1/3)")
-    shake.add_argument("--passes", type=_positive_int("--passes"), default=None,
+    shake.add_argument("--passes", type=_count("--passes"), default=None,
                        help="a fixed number of passes per cycle (default: settle each member by the "
                        "pour criterion, at most --cycle-max-sweeps)")
-    shake.add_argument("--cycle-max-sweeps", type=_positive_int("--cycle-max-sweeps"), default=40000,
-                       help="pass cap per cycle (thesis: 40,000)")
+    shake.add_argument("--cycle-max-sweeps", type=_count("--cycle-max-sweeps"), default=None,
+                       help=f"pass cap per cycle (default {SHAKE_CYCLE_MAX_SWEEPS}, the thesis's)")
     shake.add_argument("--until-stalled", action="store_true",
                        help="stop a member once its bulk packing fraction stops rising")
-    shake.add_argument("--patience", type=_positive_int("--patience"), default=1)
+    shake.add_argument("--patience", type=_count("--patience"), default=None,
+                       help="with --until-stalled: cycles without a rise before a member stops (default 1)")
     shake.add_argument("--from", dest="start_file", default=None,
                        help="start from this packing (final.npz / .xyz / text) instead of pouring")
     _add_pour_args(shake)
@@ -165,13 +192,15 @@ def build_parser() -> argparse.ArgumentParser:
                             "N = 64, d = 0.75, T* = 15.81 ... 0.00211 over 680,000 sweeps)")
     _add_scene_args(anneal, n=64, diameter=0.75, box=(3.0, 3.0, 5.0), temperature=False)
     anneal.add_argument("--schedules", nargs="+", default=None, metavar="SCHEDULE",
-                        help="K schedules, each KIND[:key=value,...] (thesis, stages, exponential, cosine, "
-                        "linear, piecewise, constant) or JSON; with --replicas R: K x R members")
-    anneal.add_argument("--scale", type=_positive_float("--scale"), default=1.0,
-                        help="scale the default thesis schedule's stage lengths (0.01: 6,800 sweeps)")
-    anneal.add_argument("--quench", type=_nonnegative_int("--quench"), default=0,
+                        help="K schedules of equal length, each KIND[:key=value,...] (thesis, stages, "
+                        "exponential, cosine, linear, piecewise, constant) or JSON; with --replicas R: "
+                        "K x R members")
+    anneal.add_argument("--scale", type=_positive_float("--scale"), default=None,
+                        help="scale the stage lengths of every thesis schedule that names no scale of its "
+                        "own (the default schedule is thesis; 0.01: 6,800 sweeps)")
+    anneal.add_argument("--quench", type=_count("--quench", low=0), default=0,
                         help="athermal sweeps appended to every schedule")
-    anneal.add_argument("--chunk", type=_positive_int("--chunk"), default=500)
+    anneal.add_argument("--chunk", type=_count("--chunk"), default=500)
     _add_outputs(anneal)
 
     scan = sub.add_parser("scan", help="system sizes in one call (default the thesis's "
@@ -180,8 +209,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="comma-separated N:d pairs")
     scan.add_argument("--box", type=_nonnegative_float("--box"), nargs=3, default=[3.0, 3.0, 5.0],
                       metavar=("LX", "LY", "H"))
-    scan.add_argument("--replicas", type=_positive_int("--replicas"), default=3, help="members per system")
-    scan.add_argument("--seed", type=int, default=0)
+    scan.add_argument("--replicas", type=_count("--replicas"), default=3, help="members per system")
+    scan.add_argument("--seed", type=_seed("--seed"), default=0, help="an integer in [0, 2**63)")
     scan.add_argument("--temperature", type=_nonnegative_float("--temperature"), default=0.0)
     scan.add_argument("--max-move-fraction", type=_positive_float("--max-move-fraction"), default=1.0 / 6.0,
                       help="each member's delta / d")
@@ -190,9 +219,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="padded: one ensemble, every member padded to the largest N; grouped: one "
                       "ensemble per system, run side by side in threads; auto (default): grouped on a "
                       "CPU, padded on an accelerator")
-    scan.add_argument("--workers", type=_positive_int("--workers"), default=None,
+    scan.add_argument("--workers", type=_count("--workers"), default=None,
                       help="grouped layout: jobs run at once in threads (default the CPU count)")
-    _add_pour_args(scan, max_sweeps=44000)
+    _add_pour_args(scan, max_sweeps=SCAN_MAX_SWEEPS)
     _add_outputs(scan)
 
     run = sub.add_parser("run", help="run a scene file (TOML), or continue one with --resume")
@@ -201,11 +230,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", default=None, help="output folder (required unless --resume)")
     run.add_argument("--resume", default=None, metavar="DIR",
                      help="continue the run in DIR from its latest checkpoint (bit-identical)")
-    run.add_argument("--replicas", type=_positive_int("--replicas"), default=None)
-    run.add_argument("--checkpoint-every", type=_nonnegative_int("--checkpoint-every"), default=None,
-                     help="checkpoint every this many sweeps (default 10000; 0: never)")
-    run.add_argument("--trace-every", type=_positive_int("--trace-every"), default=100,
-                     help="sweeps per trace.csv row (1: every pass, like the thesis's mc3d.erg)")
+    run.add_argument("--replicas", type=_count("--replicas"), default=None)
+    run.add_argument("--checkpoint-every", type=_count("--checkpoint-every", low=0), default=None,
+                     help=f"checkpoint every this many sweeps (default {DEFAULT_CHECKPOINT_EVERY}, or the "
+                     "resumed run's; 0: never)")
+    run.add_argument("--trace-every", type=_count("--trace-every"), default=None,
+                     help=f"sweeps per trace.csv row (default {DEFAULT_TRACE_EVERY}; 1: every pass, like "
+                     "the thesis's mc3d.erg); not with --resume, which keeps the run's own")
     run.add_argument("--json", action="store_true", help="print the summary as JSON")
     run.add_argument("--no-progress", action="store_true")
 
@@ -257,71 +288,167 @@ def _print_summary(summary: dict) -> None:
     print("\n".join(lines))
 
 
-def _pour_options(args, max_sweeps=None):
-    return dict(criterion=args.criterion, window=args.window, tolerance=args.tolerance, eps=args.eps,
-                max_sweeps=args.max_sweeps if max_sweeps is None else max_sweeps)
+# The settling flags and the protocol keys they set (the shared check names keys by these flags).
+SETTLING_FLAGS = {"criterion": "--criterion", "window": "--window", "tolerance": "--tolerance", "eps": "--eps"}
 
 
-def _checkpoint_every(args):
-    return args.checkpoint_every if args.out else 0
+def _settling_options(args) -> dict:
+    """The pour-criterion options the user gave: only those, so that a default never trips the
+    check that refuses a setting the criterion would ignore."""
+    return {key: getattr(args, key) for key in SETTLING_FLAGS if getattr(args, key) is not None}
+
+
+def _check_settling(kind, options, **flags) -> None:
+    """:func:`hsjax.config.check_settling_keys` with the keys spelled as this command's flags."""
+    from .config import check_settling_keys
+
+    names = dict(SETTLING_FLAGS, **flags)
+    check_settling_keys(kind, options, name=lambda key: names.get(key, key))
+
+
+def _checkpoint_every(args) -> int:
+    """The checkpoint interval: checkpoints live in the --out folder, so an explicit
+    --checkpoint-every without --out is refused instead of dropped."""
+    if args.out is None:
+        if args.checkpoint_every is not None:
+            raise ValueError(f"--checkpoint-every: checkpoints are written into the --out folder, and none is "
+                             f"given; add --out DIR (or drop --checkpoint-every {args.checkpoint_every})")
+        return 0
+    return DEFAULT_CHECKPOINT_EVERY if args.checkpoint_every is None else args.checkpoint_every
+
+
+def _scene(args, **extra):
+    from .scene import Scene
+
+    return Scene.create(args.n, args.box, args.diameter, max_move=args.max_move, strategy=args.strategy,
+                        dtype=args.dtype, neighbour_list=args.neighbour_list, **extra)
 
 
 def _run_pour(args) -> dict:
-    from .config import RunSpec, InitSpec, ProtocolSpec
+    from .config import POUR_DEFAULTS, InitSpec, ProtocolSpec, RunSpec
     from .jobs import execute
-    from .scene import Scene
 
-    scene = Scene.create(args.n, args.box, args.diameter, max_move=args.max_move,
-                         temperature=args.temperature, strategy=args.strategy, dtype=args.dtype,
-                         neighbour_list=args.neighbour_list)
-    spec = RunSpec(scene=scene, init=InitSpec("random", {}), protocols=[ProtocolSpec("pour", _pour_options(args))],
+    checkpoint_every = _checkpoint_every(args)
+    pour = dict(_settling_options(args),
+                max_sweeps=POUR_DEFAULTS["max_sweeps"] if args.max_sweeps is None else args.max_sweeps)
+    _check_settling("pour", pour, max_sweeps="--max-sweeps")
+    scene = _scene(args, temperature=args.temperature)
+    spec = RunSpec(scene=scene, init=InitSpec("random", {}), protocols=[ProtocolSpec("pour", pour)],
                    seed=args.seed, replicas=args.replicas)
-    return execute(spec, args.out, progress=not args.no_progress, checkpoint_every=_checkpoint_every(args))
+    return execute(spec, args.out, progress=not args.no_progress, checkpoint_every=checkpoint_every)
+
+
+def _shake_protocols(args) -> list:
+    """The shake command's protocol list: a pour (unless --from), then the shake.
+
+    The settling flags act on the first pour and, unless --passes fixes the passes per cycle, on
+    every cycle too; --max-sweeps caps the first pour, --cycle-max-sweeps each cycle. A flag that
+    acts on neither is refused (for example --eps with --from and --passes).
+    """
+    from .config import POUR_DEFAULTS, ProtocolSpec
+
+    settling = _settling_options(args)
+    protocols = []
+    if args.start_file is not None and not os.path.isfile(args.start_file):
+        # checked here, as the scene file's init.path is, before the output folder is touched
+        raise ValueError(f"--from: no such file {args.start_file!r}")
+    if args.start_file is None:
+        pour = dict(settling, max_sweeps=POUR_DEFAULTS["max_sweeps"] if args.max_sweeps is None else args.max_sweeps)
+        _check_settling("pour", pour, max_sweeps="--max-sweeps")
+        protocols.append(ProtocolSpec("pour", pour))
+    elif args.max_sweeps is not None:
+        raise ValueError("--max-sweeps: caps the pour before the first cycle, and --from starts from a packing "
+                         "without one; the cap per shake cycle is --cycle-max-sweeps")
+    shake = {"cycles": args.cycles, "amplitude": args.amplitude * args.diameter}
+    if args.passes is not None:
+        shake["passes"] = args.passes
+        if args.start_file is None:
+            settling = {}  # they act on the first pour above
+    elif args.cycle_max_sweeps is None:
+        shake["max_sweeps"] = SHAKE_CYCLE_MAX_SWEEPS
+    if args.cycle_max_sweeps is not None:
+        shake["max_sweeps"] = args.cycle_max_sweeps
+    shake.update(settling)
+    if args.until_stalled:
+        shake["stop_when_stalled"] = True
+    if args.patience is not None:
+        shake["patience"] = args.patience
+    _check_settling("shake", shake, max_sweeps="--cycle-max-sweeps", passes="--passes",
+                    stop_when_stalled="--until-stalled", patience="--patience")
+    protocols.append(ProtocolSpec("shake", shake))
+    return protocols
 
 
 def _run_shake(args) -> dict:
-    from .config import RunSpec, InitSpec, ProtocolSpec
+    from .config import InitSpec, RunSpec
     from .jobs import execute
-    from .scene import Scene
 
-    scene = Scene.create(args.n, args.box, args.diameter, max_move=args.max_move,
-                         temperature=args.temperature, strategy=args.strategy, dtype=args.dtype,
-                         neighbour_list=args.neighbour_list)
-    protocols = []
-    if args.start_file is None:
-        init = InitSpec("random", {})
-        protocols.append(ProtocolSpec("pour", _pour_options(args)))
-    else:
-        init = InitSpec("file", {"path": args.start_file})
-    shake = dict(cycles=args.cycles, amplitude=args.amplitude * args.diameter,
-                 stop_when_stalled=args.until_stalled, patience=args.patience)
-    if args.passes is not None:
-        shake["passes"] = args.passes
-    else:
-        shake.update(_pour_options(args, max_sweeps=args.cycle_max_sweeps))
-    protocols.append(ProtocolSpec("shake", shake))
+    checkpoint_every = _checkpoint_every(args)
+    protocols = _shake_protocols(args)
+    scene = _scene(args, temperature=args.temperature)
+    init = InitSpec("random", {}) if args.start_file is None else InitSpec("file", {"path": args.start_file})
     spec = RunSpec(scene=scene, init=init, protocols=protocols, seed=args.seed, replicas=args.replicas)
-    return execute(spec, args.out, progress=not args.no_progress, checkpoint_every=_checkpoint_every(args))
+    return execute(spec, args.out, progress=not args.no_progress, checkpoint_every=checkpoint_every)
+
+
+def _anneal_schedules(args) -> list:
+    """The anneal command's schedules, with --scale put into every thesis schedule that names no
+    scale of its own, and refused where no schedule would take it; unequal lengths are refused
+    (one anneal runs every member for one number of sweeps; padding would invent temperatures)."""
+    from . import schedules as schedules_lib
+
+    texts = args.schedules or ["thesis"]
+    specs = []
+    for k, text in enumerate(texts):
+        try:
+            specs.append(schedules_lib.parse_spec(text))
+        except schedules_lib.ScheduleError as exc:
+            raise ValueError(f"--schedules[{k}]: {exc}") from None
+    if args.scale is not None:
+        thesis = [k for k, spec in enumerate(specs) if spec.get("kind") == "thesis"]
+        if not thesis:
+            raise ValueError("--scale: scales thesis schedules, and --schedules gives none (kinds "
+                             + ", ".join(repr(spec.get("kind")) for spec in specs)
+                             + "); set each schedule's own length (sweeps=..., or scale=... for stages)")
+        named = [k for k in thesis if "scale" in specs[k]]
+        if named:
+            raise ValueError(f"--scale: the thesis schedule {texts[named[0]]!r} names its own scale; give the "
+                             "scale in one place (drop --scale or its scale=...)")
+        for k in thesis:
+            specs[k] = dict(specs[k], scale=args.scale)
+    schedules = []
+    for k, spec in enumerate(specs):
+        try:
+            schedules.append(schedules_lib.from_dict(spec))
+        except schedules_lib.ScheduleError as exc:
+            raise ValueError(f"--schedules[{k}]: {exc}" if args.schedules else f"--scale: {exc}") from None
+    try:
+        schedules_lib.check_equal_lengths(
+            schedules, name="--schedules",
+            hint="give each the same number of sweeps (sweeps=..., or scale=... for thesis and stages; "
+                 "--scale sets every thesis schedule's); --quench appends the same athermal sweeps to "
+                 "every schedule and cannot equalise them")
+    except schedules_lib.ScheduleError as exc:
+        raise ValueError(str(exc)) from None
+    return schedules
 
 
 def _run_anneal(args) -> dict:
-    from . import schedules as schedules_lib
-    from .scene import Scene
     from .studies import schedule_sweep
 
-    scene = Scene.create(args.n, args.box, args.diameter, max_move=args.max_move, thermal=True,
-                         strategy=args.strategy, dtype=args.dtype, neighbour_list=args.neighbour_list)
-    texts = args.schedules or [f"thesis:scale={args.scale!r}"]
-    schedules = [schedules_lib.parse(t) for t in texts]
+    checkpoint_every = _checkpoint_every(args)
+    schedules = _anneal_schedules(args)
+    scene = _scene(args, thermal=True)
     result = schedule_sweep(scene, schedules, replicas=args.replicas, seed=args.seed, quench=args.quench,
                             chunk=args.chunk, out_dir=args.out, progress=not args.no_progress,
-                            checkpoint_every=_checkpoint_every(args))
+                            checkpoint_every=checkpoint_every)
     return result.summary
 
 
 def _run_scan(args) -> dict:
-    from .studies import size_scan
+    from .studies import resolve_layout, size_scan
 
+    checkpoint_every = _checkpoint_every(args)
     systems = []
     for item in args.systems.split(","):
         n, sep, d = item.partition(":")
@@ -331,11 +458,16 @@ def _run_scan(args) -> dict:
             raise ValueError(f"--systems: expected comma-separated N:d pairs, got {item!r}") from None
         if not sep:
             raise ValueError(f"--systems: expected comma-separated N:d pairs, got {item!r}")
-    pour = dict(kind="pour", **_pour_options(args))
-    result = size_scan(systems, args.box, replicas=args.replicas, seed=args.seed, protocols=[pour],
+    pour = dict(_settling_options(args), max_sweeps=SCAN_MAX_SWEEPS if args.max_sweeps is None else args.max_sweeps)
+    _check_settling("pour", pour, max_sweeps="--max-sweeps")
+    if args.workers is not None and resolve_layout(args.layout) == "padded":
+        raise ValueError(f"--workers: sets the threads of the grouped layout; this scan runs padded "
+                         f"(--layout {args.layout}), one ensemble in one call, so drop --workers or use "
+                         "--layout grouped")
+    result = size_scan(systems, args.box, replicas=args.replicas, seed=args.seed, protocols=[dict(kind="pour", **pour)],
                        temperature=args.temperature, max_move_fraction=args.max_move_fraction,
                        dtype=args.dtype, out_dir=args.out, progress=not args.no_progress,
-                       checkpoint_every=_checkpoint_every(args), layout=args.layout, workers=args.workers)
+                       checkpoint_every=checkpoint_every, layout=args.layout, workers=args.workers)
     return result.summary
 
 
@@ -345,6 +477,11 @@ def _run_file(args) -> dict:
 
     every = args.checkpoint_every
     if args.resume is not None:
+        if args.trace_every is not None:
+            # the trace rows already written fix the interval: the resumed part must continue them
+            # (and stay bit-identical to an uninterrupted run), so the checkpoint's own is kept
+            raise ValueError(f"--trace-every: a resumed run keeps the trace interval it was started with "
+                             f"(stored in its checkpoint); drop --trace-every {args.trace_every}")
         spec = load_scene_file(args.scene) if args.scene else None
         return resume(args.resume, spec, replicas=args.replicas, out_dir=args.out,
                       progress=not args.no_progress, checkpoint_every=every)
@@ -354,7 +491,7 @@ def _run_file(args) -> dict:
         raise ValueError("run: --out DIR is required (the output folder)")
     spec = load_scene_file(args.scene)
     return execute(spec, args.out, replicas=args.replicas, progress=not args.no_progress,
-                   trace_every=args.trace_every,
+                   trace_every=DEFAULT_TRACE_EVERY if args.trace_every is None else args.trace_every,
                    checkpoint_every=DEFAULT_CHECKPOINT_EVERY if every is None else every)
 
 
