@@ -34,7 +34,10 @@ Contract (keys are case-sensitive; unknown keys are an error)::
     [[protocol]]
     kind = "sample"                 # sweeps, equilibrate, every
 
-Protocols run in order on the same ensemble.
+Protocols run in order on the same ensemble. A key the protocol would ignore is an error too:
+``window`` / ``tolerance`` outside the plateau criterion, ``eps`` / ``fortran_mean`` outside the
+thesis one, the settling keys of a shake with ``passes``, ``patience`` / ``min_rise`` without
+``stop_when_stalled`` (:func:`check_settling_keys`, shared with the command line).
 
 Every problem is reported as :class:`ConfigError` (a ``ValueError``) naming the key and the valid
 range, before anything is compiled.
