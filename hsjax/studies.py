@@ -863,7 +863,7 @@ def schedule_sweep(scene, schedules: Sequence, *, replicas: int = 1, seed: int =
     Args:
         scene: a thermal scene (``thermal=True``).
         schedules: K schedules (:class:`~hsjax.schedules.Schedule`, dicts or strings) of equal
-            length (shorter ones are extended at their last temperature).
+            length (unequal lengths are refused: padding would invent temperatures).
         replicas: R members per schedule (member ``k R + r`` follows schedule k).
         seed: ensemble seed; init: initial configuration (default random insertion).
         before: protocols to run first (for example a pour), as dicts or ProtocolSpecs.
@@ -878,10 +878,10 @@ def schedule_sweep(scene, schedules: Sequence, *, replicas: int = 1, seed: int =
     parsed = [schedules_lib.from_dict(s) for s in schedules]
     if not parsed:
         raise ValueError("schedules: expected at least one schedule")
-    longest = max(p.num_sweeps for p in parsed)
-    parsed = [p if p.num_sweeps == longest else
-              schedules_lib.join([p, schedules_lib.constant(float(p.table()[-1]), longest - p.num_sweeps)])
-              for p in parsed]
+    try:  # padding a shorter schedule would invent temperatures: refused, as scene files do
+        schedules_lib.check_equal_lengths(parsed, hint="give each the same number of sweeps")
+    except schedules_lib.ScheduleError as exc:
+        raise ValueError(str(exc)) from None
     if quench:
         parsed = [schedules_lib.join([p, schedules_lib.constant(0.0, int(quench))]) for p in parsed]
     specs = _protocol_specs(list(before) + [dict(kind="anneal", schedules=[p.to_dict() for p in parsed],

@@ -117,21 +117,24 @@ def test_group_statistics():
 def test_anneal_command_sweeps_schedules_in_one_ensemble(tmp_path, capsys):
     out = tmp_path / "sweep"
     argv = ["anneal", "--n", "120", "--diameter", "0.3", "--box", "1.2", "1.2", "4.5", "--seed", "2",
-            "--schedules", "constant:value=0.5,sweeps=150", "linear:start=0.5,end=0,sweeps=100",
+            "--schedules", "constant:value=0.5,sweeps=100", "linear:start=0.5,end=0,sweeps=100",
             "--quench", "50", "--chunk", "50", "--out", str(out), "--json", "--no-progress"]
+    # schedules of unequal lengths are refused, not padded with invented temperatures
+    unequal = [a.replace("sweeps=100", "sweeps=150", 1) if a.startswith("constant") else a for a in argv]
+    assert main([*unequal[:-3], str(tmp_path / "unequal"), "--no-progress"]) == 2
+    assert "equal lengths" in capsys.readouterr().err and not (tmp_path / "unequal").exists()
     assert main(argv) == 0
     summary = json.loads(capsys.readouterr().out)
     table = summary["schedule_sweep"]
-    assert [row["schedule"]["kind"] for row in table] == ["join", "join"]  # + quench (+ padding)
+    assert [row["schedule"]["kind"] for row in table] == ["join", "join"]  # + quench
     anneal = summary["protocols"][0]
-    assert anneal["sweeps"] == 200 and anneal["schedule_of_member"] == [0, 1]
+    assert anneal["sweeps"] == 150 and anneal["schedule_of_member"] == [0, 1]
     assert anneal["final_temperature"] == [0.0, 0.0]
     phi = summary["bulk_packing_fraction"]
     for k, row in enumerate(table):
         assert row["bulk_packing_fraction"]["values"] == [phi[k]]
-    # the shorter schedule was held at its last temperature, then quenched
     rows = [line.split(",") for line in (out / "trace.csv").read_text().splitlines()[1:]]
-    assert {int(r[3]) for r in rows} == {100, 200}
+    assert {int(r[3]) for r in rows} == {100, 150}
     with pytest.raises(SystemExit):
         main(["anneal", "--scale", "0"])
     assert main(["scan", "--systems", "64-0.75"]) == 2
