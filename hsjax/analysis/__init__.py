@@ -8,8 +8,8 @@ are in units of the reference diameter d (default the mean active diameter). An 
 
 Modules: :mod:`~hsjax.analysis.geometry` (cap, slab and lens volumes),
 :mod:`~hsjax.analysis.packing` (bulk, plane-growth, profile and spherical-growth packing
-fractions), :mod:`~hsjax.analysis.coordination`, :mod:`~hsjax.analysis.rdf`,
-:mod:`~hsjax.analysis.neighbours`, :mod:`~hsjax.analysis.voronoi`,
+fractions; the bulk region, or one fitted to a thin bed), :mod:`~hsjax.analysis.coordination`,
+:mod:`~hsjax.analysis.rdf`, :mod:`~hsjax.analysis.neighbours`, :mod:`~hsjax.analysis.voronoi`,
 :mod:`~hsjax.analysis.order`, :mod:`~hsjax.analysis.segregation`, and
 :mod:`~hsjax.analysis.report` (``analyze_run`` and the ``analyze`` command).
 
@@ -40,9 +40,11 @@ from .neighbours import (
 from .order import Steinhardt, spherical_harmonics, steinhardt_order
 from .packing import (
     THESIS_SAMPLE_CENTRE_HEIGHT,
+    AnalysisRegions,
     BulkPackingFraction,
     PackingProfile,
     SphericalGrowth,
+    analysis_regions,
     bed_top_height,
     bulk_packing_fraction,
     bulk_region,
@@ -73,9 +75,11 @@ __all__ = [
     "lens_volume",
     # packing fractions
     "THESIS_SAMPLE_CENTRE_HEIGHT",
+    "AnalysisRegions",
     "BulkPackingFraction",
     "PackingProfile",
     "SphericalGrowth",
+    "analysis_regions",
     "bed_top_height",
     "bulk_region",
     "bulk_packing_fraction",

@@ -120,7 +120,8 @@ def coordination_numbers(
         periodic: three bools.
         active: optional bool mask.
         tolerances: separation tolerances ``t`` (contact when ``r <= t (d_i + d_j) / 2``).
-        z_range: optional ``(z_lo, z_hi)`` [length] selecting the "central" spheres by centre
+        z_range: optional ``(z_lo, z_hi)``, or ``(B, 2)`` one per member, [length]
+            selecting the "central" spheres by centre
             height; default the bulk region.
         floor_margin: bulk region margin above the floor [units of d].
         top_margin: bulk region margin below the bed top [units of d].

@@ -146,7 +146,8 @@ def steinhardt_order(
         degrees: the l values.
         num_neighbours: use this many nearest neighbours (default 12); ignored with ``cutoff``.
         cutoff: optional neighbour cutoff [units of d] instead of a fixed count (e.g. 1.2).
-        z_range: optional region ``(z_lo, z_hi)`` [length] for the averages; default the bulk
+        z_range: optional region ``(z_lo, z_hi)``, or ``(B, 2)`` one per member, [length]
+            for the averages; default the bulk
             region (the whole box when z is periodic).
         floor_margin: bulk region margin above the floor [units of d].
         top_margin: bulk region margin below the bed top [units of d].

@@ -14,8 +14,29 @@ each column. It follows the mean level of the surface spheres and, unlike a glob
 is not set by a single sphere sitting high. For a periodic z axis the "top" is the box height.
 
 Bulk region. By default the region ``[floor_margin * d, top - top_margin * d]`` with margins of
-3 d and 2 d (validation.md 4.2), or the whole box when z is periodic; ``z_range`` overrides it.
-The same region selects the "central" spheres for coordination, g(r) and order parameters.
+3 d and 2 d, or the whole box when z is periodic; ``z_range`` overrides it, either one
+``(z_lo, z_hi)`` for the whole batch or a ``(B, 2)`` array with one region per member (what
+:func:`hsjax.analysis.analyze_run` passes when it fits a region to each bed). The same region
+selects the "central" spheres for coordination, g(r), order parameters and Voronoi cells, whose
+functions all take the same ``z_range``.
+
+Fitted region. A bed thinner than its margins has no bulk region; :func:`analysis_regions`
+then fits one to it, so that the structure analyses still see the middle of the bed:
+
+* z periodic (no floor, no top): the whole box; the bulk region is the whole box too.
+* The bulk region fits a bed of top T when ``T - (floor_margin + top_margin) d >= w``, with
+  ``w = min(min_thickness d, T)`` (default ``min_thickness`` 1 d: never ask for more than the
+  bed itself, so zero margins always fit). Then it is used as it is (kind ``"bulk"``).
+* Otherwise both margins are scaled down by one factor
+  ``s = (T - w) / ((floor_margin + top_margin) d)`` (0 <= s < 1), giving
+  ``[s floor_margin d, T - s top_margin d]``: exactly ``w`` thick, placed as the margins place
+  it (kind ``"fitted"``). A bed thinner than ``min_thickness`` d gets s = 0, the whole bed
+  ``[0, T]`` (kind ``"whole_bed"``).
+* If the region holds fewer than two sphere centres (a sparse bed), the whole bed ``[0, T]``
+  is used instead (kind ``"whole_bed"``).
+
+The bulk packing fraction is defined only where the bulk region fits; the packing fraction of
+the region actually used, and of the whole bed ``[0, T]``, always are.
 """
 
 from __future__ import annotations
@@ -41,9 +62,11 @@ from .neighbours import NeighbourSearch
 
 __all__ = [
     "THESIS_SAMPLE_CENTRE_HEIGHT",
+    "AnalysisRegions",
     "BulkPackingFraction",
     "PackingProfile",
     "SphericalGrowth",
+    "analysis_regions",
     "bed_top_height",
     "bulk_region",
     "bulk_packing_fraction",
@@ -120,14 +143,25 @@ def _regions(packings: Packings, z_range, floor_margin, top_margin, column_width
     d = packings.reference_diameter
     if z_range is not None:
         z_range = np.asarray(z_range, dtype=np.float64)
-        if z_range.shape != (2,) or not np.all(np.isfinite(z_range)) or z_range[1] <= z_range[0]:
-            raise ValueError(f"z_range: expected (z_lo, z_hi) with z_lo < z_hi, got {z_range!r}")
-        if packings.periodic[2] and (z_range[0] < 0 or z_range[1] > packings.box[2]):
+        if z_range.shape == (2,):
+            z_range = np.broadcast_to(z_range, (packings.num_members, 2))
+        if (
+            z_range.shape != (packings.num_members, 2)
+            or not np.all(np.isfinite(z_range))
+            or np.any(z_range[:, 1] <= z_range[:, 0])
+        ):
+            raise ValueError(
+                f"z_range: expected (z_lo, z_hi) or one per member, shape "
+                f"({packings.num_members}, 2), with z_lo < z_hi, got {z_range!r}"
+            )
+        if packings.periodic[2] and (
+            np.any(z_range[:, 0] < 0) or np.any(z_range[:, 1] > packings.box[2])
+        ):
             raise ValueError(
                 f"z_range: must lie inside [0, {packings.box[2]}] for a periodic z axis"
             )
-        lower = np.full(packings.num_members, z_range[0])
-        upper = np.full(packings.num_members, z_range[1])
+        lower = np.array(z_range[:, 0])
+        upper = np.array(z_range[:, 1])
     elif packings.periodic[2]:
         lower = np.zeros(packings.num_members)
         upper = np.full(packings.num_members, packings.box[2])
@@ -165,7 +199,7 @@ def bulk_region(
         box: ``(Lx, Ly, H)`` [length].
         periodic: three bools.
         active: optional bool mask.
-        z_range: optional explicit ``(z_lo, z_hi)`` [length].
+        z_range: optional explicit ``(z_lo, z_hi)`` or ``(B, 2)`` per member [length].
         floor_margin: excluded height above the floor [units of d].
         top_margin: excluded depth below the bed top [units of d].
         reference_diameter: unit d [length].
@@ -176,6 +210,125 @@ def bulk_region(
     packings = prepare_packings(positions, diameters, box, periodic, active, reference_diameter)
     lower, upper, _ = _regions(packings, z_range, floor_margin, top_margin)
     return packings.unbatch(lower), packings.unbatch(upper)
+
+
+#: Kinds of :class:`AnalysisRegions` (see the module docstring).
+REGION_KINDS = ("bulk", "fitted", "whole_bed", "whole_box")
+
+
+class AnalysisRegions(NamedTuple):
+    """The height region each member's structure is analysed over (see the module docstring).
+
+    Every field is a ``(B,)`` array (a scalar for one packing).
+
+    Attributes:
+        kind: ``"bulk"``, ``"fitted"``, ``"whole_bed"`` or ``"whole_box"``.
+        z_lo: lower face [length].
+        z_hi: upper face [length].
+        floor_margin: the margin above the floor actually used [units of d].
+        top_margin: the margin below the bed top actually used [units of d].
+        bulk_fits: whether the requested bulk region fits the bed (bulk quantities defined).
+        bed_top: measured bed top [length] (``box[2]`` for periodic z).
+        num_centres: sphere centres inside ``[z_lo, z_hi]``.
+        reference_diameter: unit d [length].
+    """
+
+    kind: np.ndarray
+    z_lo: np.ndarray
+    z_hi: np.ndarray
+    floor_margin: np.ndarray
+    top_margin: np.ndarray
+    bulk_fits: np.ndarray
+    bed_top: np.ndarray
+    num_centres: np.ndarray
+    reference_diameter: float
+
+
+def analysis_regions(
+    positions,
+    diameters,
+    box,
+    periodic=(True, True, False),
+    active=None,
+    floor_margin: float = 3.0,
+    top_margin: float = 2.0,
+    min_thickness: float = 1.0,
+    column_width: float = 2.0,
+    reference_diameter=None,
+) -> AnalysisRegions:
+    """The bulk region where it fits each bed, else a region fitted to the bed.
+
+    The rule is in the module docstring ("Fitted region"). Pass ``z_range=(z_lo, z_hi)`` of
+    the result, stacked to ``(B, 2)``, to the other analyses to use it.
+
+    Args:
+        positions: ``(N, 3)`` or ``(B, N, 3)`` [length].
+        diameters: ``(N,)`` or ``(B, N)`` [length].
+        box: ``(Lx, Ly, H)`` [length].
+        periodic: three bools.
+        active: optional bool mask.
+        floor_margin: requested margin above the floor [units of d].
+        top_margin: requested margin below the bed top [units of d].
+        min_thickness: the least thickness of bulk region that counts as fitting, and the
+            thickness of a fitted region [units of d].
+        column_width: column side for the bed-top measurement [units of d].
+        reference_diameter: unit d [length]; default the mean active diameter.
+
+    Returns:
+        :class:`AnalysisRegions`.
+
+    Example:
+        >>> import numpy as np
+        >>> grid = np.stack(np.meshgrid(*[np.arange(4) + 0.5] * 3), -1).reshape(-1, 3)
+        >>> three_layers = grid[grid[:, 2] < 3]  # a bed 3 d thick
+        >>> regions = analysis_regions(three_layers, np.ones(48), (4, 4, 10))
+        >>> str(regions.kind), round(float(regions.z_lo), 6), round(float(regions.z_hi), 6)
+        ('fitted', 1.2, 2.2)
+    """
+    packings = prepare_packings(positions, diameters, box, periodic, active, reference_diameter)
+    floor_margin = check_non_negative(floor_margin, "floor_margin")
+    top_margin = check_non_negative(top_margin, "top_margin")
+    min_thickness = check_positive(min_thickness, "min_thickness")
+    tops = _bed_tops(packings, check_positive(column_width, "column_width"))
+    d = packings.reference_diameter
+    num_members = packings.num_members
+    kind = np.empty(num_members, dtype=object)
+    lower, upper = np.zeros(num_members), np.array(tops, dtype=np.float64)
+    scale = np.ones(num_members)
+    fits = np.ones(num_members, dtype=bool)
+    num_centres = np.zeros(num_members, dtype=int)
+    for b in range(num_members):
+        z = packings.member(b).positions[:, 2]
+        if packings.periodic[2]:
+            kind[b], scale[b] = "whole_box", 0.0
+            num_centres[b] = len(z)
+            continue
+        top = tops[b]
+        wanted = min(min_thickness * d, top)
+        margins = (floor_margin + top_margin) * d
+        # A relative tolerance so that a bed exactly as thick as margins + w still fits.
+        fits[b] = top - margins >= wanted * (1.0 - 1e-12)
+        if not fits[b]:
+            scale[b] = max(0.0, (top - wanted) / margins) if margins > 0 else 0.0
+        kind[b] = "bulk" if fits[b] else ("fitted" if scale[b] > 0 else "whole_bed")
+        lower[b] = scale[b] * floor_margin * d
+        upper[b] = top - scale[b] * top_margin * d
+        num_centres[b] = int(np.sum((z >= lower[b]) & (z <= upper[b])))
+        if num_centres[b] < 2:
+            kind[b], lower[b], upper[b], scale[b] = "whole_bed", 0.0, top, 0.0
+            num_centres[b] = int(np.sum((z >= 0.0) & (z <= top)))
+    u = packings.unbatch
+    return AnalysisRegions(
+        u(kind.astype(str)),
+        u(lower),
+        u(upper),
+        u(scale * floor_margin),
+        u(scale * top_margin),
+        u(fits),
+        u(tops),
+        u(num_centres),
+        d,
+    )
 
 
 class BulkPackingFraction(NamedTuple):
@@ -236,7 +389,8 @@ def bulk_packing_fraction(
         box: ``(Lx, Ly, H)`` [length].
         periodic: three bools.
         active: optional ``(N,)`` or ``(B, N)`` bool mask.
-        z_range: optional ``(z_lo, z_hi)`` [length]; default the bulk region.
+        z_range: optional ``(z_lo, z_hi)`` or ``(B, 2)`` per member [length]; default the bulk
+            region.
         floor_margin: excluded height above the floor [units of d] (slab only).
         top_margin: excluded depth below the bed top [units of d] (slab only).
         reference_diameter: unit d [length]; default the mean active diameter.

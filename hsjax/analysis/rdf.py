@@ -111,7 +111,8 @@ def radial_distribution(
         r_max: largest distance [units of d].
         r_min: smallest distance [units of d].
         edge_correction: exact shell-in-region volumes (True) or origin restriction (False).
-        z_range: optional region ``(z_lo, z_hi)`` [length]; default the bulk region.
+        z_range: optional region ``(z_lo, z_hi)``, or ``(B, 2)`` one per member, [length];
+            default the bulk region.
         floor_margin: bulk region margin above the floor [units of d].
         top_margin: bulk region margin below the bed top [units of d].
         reference_diameter: unit d [length].

@@ -133,7 +133,8 @@ def voronoi_cells(
         active: optional bool mask.
         backend: ``"pyvoro"`` or ``"freud"`` (fully periodic, equal-weight Voronoi only).
         radical: radical (Laguerre) tessellation with the sphere radii (pyvoro only).
-        z_range: optional ``(z_lo, z_hi)`` [length] for the statistics; default bulk region.
+        z_range: optional ``(z_lo, z_hi)``, or ``(B, 2)`` one per member, [length] for the
+            statistics; default bulk region.
         floor_margin: bulk region margin above the floor [units of d].
         top_margin: bulk region margin below the bed top [units of d].
         reference_diameter: unit d [length].
