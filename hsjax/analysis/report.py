@@ -1,16 +1,36 @@
-"""Analyse a sampler run directory: ``analysis.json``, CSV tables and PNG plots.
+"""Analyse a sampler run folder: ``analysis.json``, CSV tables and PNG plots.
 
-:func:`analyze_run` reads ``final.npz`` (arrays ``positions`` (B, N, 3), ``diameters`` (N,),
-``box`` (3,), ``periodic`` (3,), optional ``active`` (B, N)) and writes to ``out_dir``
-(default ``<run_dir>/analysis``)::
+:func:`analyze_run` reads ``final.npz`` (:func:`load_run`: ``positions`` (B, N, 3), each
+member's own ``diameters`` (B, N), ``box`` (3,), ``periodic`` (3,), ``active`` (B, N), and the
+system or schedule of each member where the run has them) and writes to ``out_dir`` (default
+``<run_dir>/analysis``; a previous analysis there is replaced)::
 
-    analysis.json                 per-member results and the ensemble mean / std / sem
+    analysis.json                 per-member results, the ensemble mean / std / sem, and per
+                                  system / schedule rows (``groups``)
     ensemble/*.csv                phi_profile, g_r, g_code, coordination, nn_cdf,
                                   voronoi_local_phi: ensemble mean and spread on common grids
     *.png                         the same quantities plotted: members thin, mean with a
                                   +-1 std band
+    groups.csv, phi_by_group.png  size scans and schedule sweeps: one row / point per system
+                                  (labelled by N and d) or schedule, mean and std over members
     members/member_XXX/*.csv      the tables of each member
     members/member_XXX/report.png one multi-panel figure per member (see ``member_plots``)
+
+Every member is analysed with its own diameters, over its active spheres, in units of its own
+d (its mean diameter, unless ``reference_diameter`` is given).
+
+Regions. Structure (coordination, g(r), q4 / q6, Voronoi) is measured over one height region per
+member (:func:`~hsjax.analysis.packing.analysis_regions`): the bulk region
+``[floor_margin d, top - top_margin d]`` where it fits the bed, otherwise a region fitted to
+the middle of the bed (both margins scaled down by one factor so that ``min_region_thickness``
+d remain), the whole box when z is periodic. ``members[].region`` states the region used (in
+d and in length) and whether it is the default bulk region. Where the bulk region does not fit,
+``bulk_packing_fraction`` is null and ``bulk_packing_fraction_note`` says why; the packing
+fraction of the region used (``region_packing_fraction``) and of the whole bed ``[0, top]``
+(``bed_packing_fraction``), the profile phi(z) and plane growth are always given.
+
+``analysis.json`` is strict JSON: an undefined number is null, with a ``<name>_note`` (or a
+``note`` in its section) beside it saying why.
 
 :func:`add_analyze_command` registers the ``analyze`` sub-command (``hsjax analyze DIR``).
 Plots use matplotlib's object-oriented API with the Agg canvas, so no global backend is set.
@@ -19,18 +39,22 @@ Plots use matplotlib's object-oriented API with the Agg canvas, so no global bac
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import math
+import os
 import warnings
 from pathlib import Path
 
 import numpy as np
 
-from ._inputs import prepare_packings
+from ._inputs import check_non_negative, check_positive, prepare_packings
+from ._run_folder import load_run
 from .coordination import THESIS_TOLERANCES, coordination_numbers
 from .neighbours import corrected_packing_fraction, nearest_neighbours
 from .order import steinhardt_order
 from .packing import (
+    analysis_regions,
     bulk_packing_fraction,
     cumulative_packing_fraction,
     packing_fraction_profile,
@@ -49,6 +73,7 @@ DEFAULT_OPTIONS = {
     "min_contacts": 4,
     "floor_margin": 3.0,  # bulk region: excluded height above the floor [d]
     "top_margin": 2.0,  # bulk region: excluded depth below the bed top [d]
+    "min_region_thickness": 1.0,  # least bulk region that fits; fitted region thickness [d]
     "profile_bin_width": 0.05,  # phi(z) bin [d]
     "plane_step": 1.0 / 3.0,  # plane-growth heights: multiples of this [d] (0.1 in at d=0.3 in)
     "rdf_bin_width": 0.02,  # normalised g(r) bin [d]
@@ -66,66 +91,6 @@ DEFAULT_OPTIONS = {
 }
 
 _MEMBER_PLOT_LIMIT = 16
-
-
-# ----------------------------------------------------------------------------- loading
-
-
-def load_run(run_dir) -> dict:
-    """Read and validate ``final.npz`` of a run directory.
-
-    Args:
-        run_dir: path of the run directory.
-
-    Returns:
-        Dict with ``positions`` (B, N, 3), ``diameters``, ``box``, ``periodic`` (tuple) and
-        ``active`` (B, N) or None, plus ``summary`` (the parsed ``summary.json`` or None).
-
-    Raises:
-        ValueError: naming ``run_dir`` or the array, for a missing directory or file, missing
-            arrays, wrong shapes or NaN.
-    """
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise ValueError(f"run_dir: {str(run_dir)!r} is not a directory")
-    path = run_dir / "final.npz"
-    if not path.is_file():
-        raise ValueError(f"run_dir: {str(run_dir)!r} has no final.npz")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {key: data[key] for key in data.files}
-    except Exception as error:  # a truncated or foreign file
-        raise ValueError(f"run_dir: cannot read {str(path)!r} ({error})") from None
-    for key in ("positions", "diameters", "box", "periodic"):
-        if key not in arrays:
-            raise ValueError(f"final.npz: missing array {key!r} (has {sorted(arrays)})")
-    positions = np.asarray(arrays["positions"], dtype=np.float64)
-    if positions.ndim == 2:
-        positions = positions[None]
-    if positions.ndim != 3 or positions.shape[-1] != 3:
-        raise ValueError(
-            f"positions: expected shape (B, N, 3) in final.npz, got {arrays['positions'].shape}"
-        )
-    active = arrays.get("active")
-    if active is not None and active.ndim == 1:
-        active = np.broadcast_to(active, positions.shape[:2])
-    # Full validation (shapes against each other, NaN, signs) with the parameter names.
-    prepare_packings(positions, arrays["diameters"], arrays["box"], arrays["periodic"], active)
-    summary = None
-    summary_path = run_dir / "summary.json"
-    if summary_path.is_file():
-        try:
-            summary = json.loads(summary_path.read_text())
-        except (OSError, ValueError):
-            summary = None  # the summary is informative only; analysis does not need it
-    return {
-        "positions": positions,
-        "diameters": np.asarray(arrays["diameters"], dtype=np.float64),
-        "box": np.asarray(arrays["box"], dtype=np.float64),
-        "periodic": tuple(bool(flag) for flag in np.asarray(arrays["periodic"])),
-        "active": None if active is None else np.asarray(active, dtype=bool),
-        "summary": summary,
-    }
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -202,6 +167,9 @@ def _check_options(options: dict) -> dict:
         raise ValueError(
             f"member_plots: expected 'auto', 'all' or 'none', got {merged['member_plots']!r}"
         )
+    for name in ("floor_margin", "top_margin"):
+        check_non_negative(merged[name], name)
+    check_positive(merged["min_region_thickness"], "min_region_thickness")
     return merged
 
 
@@ -251,7 +219,7 @@ def _plot_profile(axis, tables, members, region=()):
         axis.axhline(height, color="C3", lw=0.6, ls="--")
     axis.set_xlabel("local packing fraction phi(z)")
     axis.set_ylabel("z / d")
-    axis.set_title("packing-fraction profile (dashed: bulk region)")
+    axis.set_title("packing-fraction profile (dashed: analysis region)")
 
 
 def _plot_rdf(axis, tables, members, region=()):
@@ -283,7 +251,7 @@ def _plot_coordination(axis, tables, members, region=()):
             label=f"r <= {tolerance:g} d_ij",
         )
     axis.set_xlabel("contacts")
-    axis.set_ylabel("fraction of bulk spheres")
+    axis.set_ylabel("fraction of the region's spheres")
     axis.set_title("coordination" + (" (rattlers removed)" if tables["rattlers_removed"] else ""))
     axis.legend(fontsize=7)
 
@@ -304,7 +272,7 @@ def _plot_voronoi(axis, tables, members, region=()):
     _band(axis, tables["voronoi_phi_centres"], tables["voronoi_density"][members], "density")
     axis.set_xlabel("local packing fraction (Voronoi)")
     axis.set_ylabel("probability density")
-    axis.set_title("Voronoi local packing fraction (bulk, top excluded)")
+    axis.set_title("Voronoi local packing fraction (analysis region, top excluded)")
     populated = np.flatnonzero(np.nansum(tables["voronoi_density"][members], axis=0) > 0)
     if len(populated):
         centres = tables["voronoi_phi_centres"]
@@ -323,41 +291,138 @@ _PLOTS = {
 # ----------------------------------------------------------------------------- analysis
 
 
-def _analyse(packing: dict, options: dict):
-    """Run every analysis on the batch; return (member dicts, tables for CSV and plots)."""
-    positions, diameters = packing["positions"], packing["diameters"]
-    box, periodic, active = packing["box"], packing["periodic"], packing["active"]
-    packings = prepare_packings(
-        positions, diameters, box, periodic, active, options["reference_diameter"], min_spheres=2
-    )
-    d = packings.reference_diameter
-    common = dict(active=packings.active, reference_diameter=d)
-    region = dict(floor_margin=options["floor_margin"], top_margin=options["top_margin"])
-    args = (packings.positions, packings.diameters, packings.box, packings.periodic)
-    num_members = packings.num_members
+def _unit_groups(packings, reference_diameter):
+    """Members that share one unit d, as a list of ``(d [length], (b,) member indices)``.
 
-    bulk = bulk_packing_fraction(*args, **common, **region)
+    The unit of a member is the caller's ``reference_diameter``, or else the member's own mean
+    active diameter, so that the margins, bins and cutoffs "in units of d" of a size scan's
+    d = 0.5 members are not those of its d = 0.4 members. Members of one unit are analysed as
+    one batch (on the analysis threads).
+    """
+    if reference_diameter is not None:
+        return [(float(reference_diameter), np.arange(packings.num_members))]
+    means = np.array([np.mean(packings.member(b).diameters) for b in range(packings.num_members)])
+    units = []
+    for b, mean in enumerate(means):
+        for unit in units:
+            if abs(unit[0] - mean) <= 1e-9 * mean:
+                unit[1].append(b)
+                break
+        else:
+            units.append((float(mean), [b]))
+    return [(unit, np.asarray(members)) for unit, members in units]
+
+
+def _rdf_grid(options) -> np.ndarray:
+    """Bin centres [d] of the normalised g(r) (as :func:`radial_distribution` bins it)."""
+    num_bins = max(1, round(options["rdf_r_max"] / options["rdf_bin_width"]))
+    return (np.arange(num_bins) + 0.5) * options["rdf_r_max"] / num_bins
+
+
+def _code_grid(options) -> np.ndarray:
+    """Bin midpoints [d] of the thesis's g_code (as :func:`thesis_radial_distribution`)."""
+    width = options["thesis_rdf_bin_width"]
+    num_bins = max(1, int(np.floor(options["thesis_rdf_r_max"] / width + 1e-9)))
+    return (np.arange(num_bins) + 0.5) * width
+
+
+def _region_description(regions, k: int, floor_margin: float, top_margin: float, d: float):
+    """One sentence saying which height region member ``k`` was analysed over, and why."""
+    kind = str(regions.kind[k])
+    thickness = (regions.z_hi[k] - regions.z_lo[k]) / d
+    if kind == "whole_box":
+        return "the whole periodic box (z is periodic: no floor and no top)"
+    if kind == "bulk":
+        return (
+            f"the bulk region: {floor_margin:g} d above the floor to {top_margin:g} d below "
+            f"the bed top ({thickness:.3g} d)"
+        )
+    if kind == "fitted":
+        return (
+            f"fitted to the bed: the {floor_margin:g} d and {top_margin:g} d margins scaled "
+            f"down to {regions.floor_margin[k]:.3g} d and {regions.top_margin[k]:.3g} d so that "
+            f"{thickness:.3g} d of the {regions.bed_top[k] / d:.3g} d bed remains"
+        )
+    return f"the whole bed, floor to top ({thickness:.3g} d): too thin or sparse for less"
+
+
+def _thin_bed_note(regions, k: int, options: dict, d: float) -> str:
+    return (
+        f"bed {regions.bed_top[k] / d:.3g} d thick, thinner than the "
+        f"{options['floor_margin']:g} d + {options['top_margin']:g} d margins plus "
+        f"{min(options['min_region_thickness'], regions.bed_top[k] / d):.3g} d of bulk region"
+    )
+
+
+def _analyse_unit(full, index, d: float, options: dict):
+    """Analyse the members ``index`` of ``full`` (one unit d); return (member dicts, tables)."""
+    positions = full.positions[index]
+    diameters = full.diameters[index]
+    active = full.active[index]
+    num_members = len(index)
+    box, periodic = full.box, full.periodic
+    args = (positions, diameters, box, periodic)
+    common = {"active": active, "reference_diameter": d}
+    failures = {}  # analysis name -> why it could not be done for these members
+
+    def attempt(name, function, *positional, **keywords):
+        try:
+            return function(*positional, **keywords)
+        except ValueError as error:
+            failures[name] = str(error)
+            return None
+
+    regions = analysis_regions(
+        *args,
+        **common,
+        floor_margin=options["floor_margin"],
+        top_margin=options["top_margin"],
+        min_thickness=options["min_region_thickness"],
+    )
+    tops = regions.bed_top
+    z_range = np.stack([regions.z_lo, regions.z_hi], axis=1)
+    bed_range = np.stack([np.zeros(num_members), tops], axis=1)
+    if periodic[2]:
+        bulk_range = bed_range
+    else:
+        bulk_range = np.where(
+            regions.bulk_fits[:, None],
+            np.stack(
+                [
+                    np.full(num_members, options["floor_margin"] * d),
+                    tops - options["top_margin"] * d,
+                ],
+                axis=1,
+            ),
+            bed_range,  # a placeholder: the bulk value of these members is not reported
+        )
+    in_region = {"z_range": z_range}
+    region_phi = bulk_packing_fraction(*args, **common, **in_region).packing_fraction
+    bed_phi = bulk_packing_fraction(*args, **common, z_range=bed_range).packing_fraction
+    bulk_phi = np.where(
+        regions.bulk_fits,
+        bulk_packing_fraction(*args, **common, z_range=bulk_range).packing_fraction,
+        np.nan,
+    )
     profile = packing_fraction_profile(*args, **common, bin_width=options["profile_bin_width"])
-    top_over_d = np.nanmax(bulk.bed_top) / d
+    top_over_d = np.max(tops) / d
     plane_heights = (
         d
         * options["plane_step"]
-        * np.arange(1, int(np.floor(top_over_d / options["plane_step"])) + 1)
+        * np.arange(1, int(np.floor(top_over_d / options["plane_step"] + 1e-9)) + 1)
     )
     plane = (
-        cumulative_packing_fraction(
-            *args[:3], plane_heights, periodic=packings.periodic, active=packings.active
-        )
+        cumulative_packing_fraction(*args[:3], plane_heights, periodic=periodic, active=active)
         if len(plane_heights)
         else np.zeros((num_members, 0))
     )
     tolerances = tuple(float(t) for t in np.atleast_1d(options["tolerances"]))
-    raw = coordination_numbers(*args, **common, **region, tolerances=tolerances)
+    raw = coordination_numbers(*args, **common, **in_region, tolerances=tolerances)
     cleaned = (
         coordination_numbers(
             *args,
             **common,
-            **region,
+            **in_region,
             tolerances=tolerances,
             remove_rattlers=True,
             min_contacts=options["min_contacts"],
@@ -365,191 +430,368 @@ def _analyse(packing: dict, options: dict):
         if options["remove_rattlers"]
         else None
     )
-    rdf = radial_distribution(
+    rdf = attempt(
+        "rdf",
+        radial_distribution,
         *args,
         **common,
-        **region,
+        **in_region,
         bin_width=options["rdf_bin_width"],
         r_max=options["rdf_r_max"],
         edge_correction=options["edge_correction"],
     )
-    code = thesis_radial_distribution(
+    code = attempt(
+        "rdf",
+        thesis_radial_distribution,
         *args,
         **common,
         bin_width=options["thesis_rdf_bin_width"],
         r_max=options["thesis_rdf_r_max"],
     )
-    nn = nearest_neighbours(*args, active=packings.active)
-    order = steinhardt_order(
+    nn = nearest_neighbours(*args, active=active)
+    order = attempt(
+        "order",
+        steinhardt_order,
         *args,
         **common,
-        **region,
+        **in_region,
         num_neighbours=options["order_neighbours"],
         cutoff=options["order_cutoff"],
     )
-    seg = segregation(*args, active=packings.active)
+    seg = segregation(*args, active=active)
     growth = (
-        spherical_growth_packing_fraction(*args, **common, mode="corrected")
+        attempt(
+            "spherical_growth",
+            spherical_growth_packing_fraction,
+            *args,
+            **common,
+            mode="corrected",
+        )
         if options["spherical_growth"]
         else None
     )
-    cells = voronoi_cells(*args, **common, **region) if options["voronoi"] else None
+    cells = (
+        attempt("voronoi", voronoi_cells, *args, **common, **in_region)
+        if options["voronoi"]
+        else None
+    )
 
-    # Common grids for the ensemble tables.
-    rdf_r_over_d = rdf.centres / d
+    rdf_r_over_d = _rdf_grid(options) if rdf is None else rdf.centres / d
+    rdf_g = np.full((num_members, len(rdf_r_over_d)), np.nan) if rdf is None else rdf.g
+    code_r_over_d = _code_grid(options) if code is None else code.midpoints_over_d
+    code_g, code_neighbours = (
+        (np.full((num_members, len(code_r_over_d)), np.nan),) * 2
+        if code is None
+        else (code.g_code, code.mean_neighbours)
+    )
     coordination = cleaned if cleaned is not None else raw
     with np.errstate(invalid="ignore", divide="ignore"):
         coordination_fraction = coordination.distribution / coordination.num_spheres[..., None]
-    gaps = nn.ratio[packings.active] - 1.0
-    positive = gaps[gaps > 0]
-    low = max(positive.min(), 1e-16) if len(positive) else 1e-12
-    high = max(gaps.max(), low * 10)
-    nn_gap_grid = np.logspace(np.log10(low), np.log10(high), 200)
-    nn_cdf = np.array(
-        [
-            np.searchsorted(np.sort(row[np.isfinite(row)] - 1.0), nn_gap_grid, side="right")
-            / np.isfinite(row).sum()
-            for row in nn.ratio
-        ]
-    )
     tables = {
-        "reference_diameter": d,
         "profile_z_over_d": profile.centres / d,
         "profile_phi": profile.packing_fraction,
         "rdf_r_over_d": rdf_r_over_d,
-        "rdf_g": rdf.g,
-        "code_r_over_d": code.midpoints_over_d,
-        "code_g": code.g_code,
-        "code_mean_neighbours": code.mean_neighbours,
-        "tolerances": tolerances,
-        "rattlers_removed": cleaned is not None,
+        "rdf_g": rdf_g,
+        "code_r_over_d": code_r_over_d,
+        "code_g": code_g,
+        "code_mean_neighbours": code_neighbours,
         "coordination_raw": raw.distribution,
         "coordination_clean": None if cleaned is None else cleaned.distribution,
         "coordination_fraction": coordination_fraction,
-        "nn_gap_grid": nn_gap_grid,
-        "nn_cdf": nn_cdf,
         "nn_ratio": nn.ratio,
         "nn_unique": nn.unique,
-        "active": packings.active,
+        "region_over_d": z_range / d,
     }
-    if cells is not None:
+    if options["voronoi"]:
         edges = np.arange(0.0, 1.0 + 1e-9, options["voronoi_bin_width"])
-        density = np.array(
+        tables["voronoi_phi_centres"] = 0.5 * (edges[1:] + edges[:-1])
+        tables["voronoi_density"] = np.array(
             [
                 np.histogram(
-                    cells.local_packing_fraction[b][cells.selected[b]], bins=edges, density=True
+                    cells.local_packing_fraction[k][cells.selected[k]], bins=edges, density=True
                 )[0]
-                if cells.selected[b].any()
+                if cells is not None and cells.selected[k].any()
                 else np.full(len(edges) - 1, np.nan)
-                for b in range(num_members)
+                for k in range(num_members)
             ]
         )
-        tables["voronoi_phi_centres"] = 0.5 * (edges[1:] + edges[:-1])
-        tables["voronoi_density"] = density
 
-    contact_bin = int(np.searchsorted(code.edges / d, 1.1) - 1)
+    contact_bin = None if code is None else int(np.searchsorted(code.edges / d, 1.1) - 1)
     members = []
-    for b in range(num_members):
-        n_spheres = int(packings.active[b].sum())
+    for k, b in enumerate(index):
+        kind = str(regions.kind[k])
+        bulk_fits = bool(regions.bulk_fits[k])
         member = {
-            "member": b,
-            "num_spheres": n_spheres,
-            "bed_top": bulk.bed_top[b],
-            "bed_top_over_d": bulk.bed_top[b] / d,
-            "bulk_region_over_d": [bulk.z_lo[b] / d, bulk.z_hi[b] / d],
-            "bulk_packing_fraction": bulk.packing_fraction[b],
+            "member": int(b),
+            "num_spheres": int(active[k].sum()),
+            "reference_diameter": d,
+            "bed_top": tops[k],
+            "bed_top_over_d": tops[k] / d,
+            "region": {
+                "kind": kind,
+                "is_default_bulk_region": kind in ("bulk", "whole_box"),
+                "description": _region_description(
+                    regions, k, options["floor_margin"], options["top_margin"], d
+                ),
+                "z_lo": regions.z_lo[k],
+                "z_hi": regions.z_hi[k],
+                "z_lo_over_d": regions.z_lo[k] / d,
+                "z_hi_over_d": regions.z_hi[k] / d,
+                "thickness_over_d": (regions.z_hi[k] - regions.z_lo[k]) / d,
+                "floor_margin_over_d": regions.floor_margin[k],
+                "top_margin_over_d": regions.top_margin[k],
+                "num_sphere_centres": regions.num_centres[k],
+            },
+            "bulk_region_over_d": list(bulk_range[k] / d) if bulk_fits else None,
+            "bulk_packing_fraction": bulk_phi[k],
+            "region_packing_fraction": region_phi[k],
+            "bed_packing_fraction": bed_phi[k],
             "plane_growth": {
                 "heights_over_d": plane_heights / d,
-                "packing_fraction": plane[b],
-                "mean": float(np.mean(plane[b])) if plane.shape[1] else None,
-                "std": float(np.std(plane[b], ddof=1)) if plane.shape[1] > 1 else None,
+                "packing_fraction": plane[k],
+                "mean": float(np.mean(plane[k])) if plane.shape[1] else None,
+                "std": float(np.std(plane[k], ddof=1)) if plane.shape[1] > 1 else None,
             },
             "coordination": {
                 f"{tol:g}": {
-                    "mean": raw.mean[b, t],
-                    "num_spheres": raw.num_spheres[b, t],
-                    "distribution": raw.distribution[b, t],
+                    "mean": raw.mean[k, t],
+                    "num_spheres": raw.num_spheres[k, t],
+                    "distribution": raw.distribution[k, t],
                 }
                 for t, tol in enumerate(tolerances)
             },
         }
+        if not bulk_fits:
+            note = _thin_bed_note(regions, k, options, d)
+            member["bulk_region_over_d_note"] = note
+            member["bulk_packing_fraction_note"] = note
         if cleaned is not None:
             member["coordination_without_rattlers"] = {
                 f"{tol:g}": {
-                    "mean": cleaned.mean[b, t],
-                    "num_spheres": cleaned.num_spheres[b, t],
-                    "rattler_fraction": cleaned.rattler_fraction[b, t],
-                    "distribution": cleaned.distribution[b, t],
+                    "mean": cleaned.mean[k, t],
+                    "num_spheres": cleaned.num_spheres[k, t],
+                    "rattler_fraction": cleaned.rattler_fraction[k, t],
+                    "distribution": cleaned.distribution[k, t],
                 }
                 for t, tol in enumerate(tolerances)
             }
-        try:
-            second = split_second_peak(rdf_r_over_d, rdf.g[b])._asdict()
-        except ValueError:
-            second = None  # r_max or the bins do not cover the second peak
-        code_peaks = find_peaks(code.midpoints_over_d, code.g_code[b], count=5)
-        member["rdf"] = {
-            "num_origins": rdf.num_origins[b],
-            "density_d3": rdf.density[b] * d**3,
-            "peaks_over_d": find_peaks(rdf_r_over_d, rdf.g[b], count=8),
-            "split_second_peak": second,
-            # The thesis's headline g value "at r/D = 1" is its bin (1.0, 1.2] d (C.7/C.8).
-            "thesis_g_code_bin_at_1.1": code.g_code[b][contact_bin],
-            "thesis_peaks_over_d": code_peaks,
-        }
-        median = nn.median_ratio[b]
+            for entry in member["coordination_without_rattlers"].values():
+                if entry["num_spheres"] == 0:
+                    entry["mean_note"] = "every sphere of the region is a rattler"
+        if rdf is None or code is None:
+            member["rdf"] = None
+            member["rdf_note"] = failures["rdf"]
+        else:
+            try:
+                second = split_second_peak(rdf_r_over_d, rdf.g[k])._asdict()
+            except ValueError:
+                second = None  # r_max or the bins do not cover the second peak
+            member["rdf"] = {
+                "num_origins": rdf.num_origins[k],
+                "density_d3": rdf.density[k] * d**3,
+                "peaks_over_d": find_peaks(rdf_r_over_d, rdf.g[k], count=8),
+                "split_second_peak": second,
+                # The thesis's headline g value "at r/D = 1" is its bin (1.0, 1.2] d (C.7/C.8).
+                "thesis_g_code_bin_at_1.1": code.g_code[k][contact_bin],
+                "thesis_peaks_over_d": find_peaks(code.midpoints_over_d, code.g_code[k], count=5),
+            }
+            if second is None:
+                member["rdf"]["split_second_peak_note"] = "g(r) does not reach the second peak"
+            if rdf.num_origins[k] == 0:
+                member["rdf"]["note"] = "no sphere of the region qualifies as an origin"
+        median = nn.median_ratio[k]
         member["nearest_neighbours"] = {
             "median_over_contact": median,
-            "median_unique_over_contact": nn.median_ratio_unique[b],
-            "num_unique": nn.num_unique[b],
-            "min_over_contact": np.nanmin(nn.ratio[b]),
-            "max_over_contact": np.nanmax(nn.ratio[b]),
-            "corrected_bulk_packing_fraction": corrected_packing_fraction(
-                bulk.packing_fraction[b], median
-            ),
+            "median_unique_over_contact": nn.median_ratio_unique[k],
+            "num_unique": nn.num_unique[k],
+            "min_over_contact": np.nanmin(nn.ratio[k]),
+            "max_over_contact": np.nanmax(nn.ratio[k]),
+            "corrected_bulk_packing_fraction": corrected_packing_fraction(bulk_phi[k], median),
+            "corrected_region_packing_fraction": corrected_packing_fraction(region_phi[k], median),
         }
-        member["order"] = {
-            f"q{degree}_local_mean": order.local_mean[b, k]
-            for k, degree in enumerate(order.degrees)
-        }
-        member["order"].update(
-            {
-                f"Q{degree}_global": order.global_order[b, k]
-                for k, degree in enumerate(order.degrees)
+        if not bulk_fits:
+            member["nearest_neighbours"]["corrected_bulk_packing_fraction_note"] = member[
+                "bulk_packing_fraction_note"
+            ]
+        if order is None:
+            member["order"] = None
+            member["order_note"] = failures["order"]
+        else:
+            member["order"] = {
+                f"q{degree}_local_mean": order.local_mean[k, j]
+                for j, degree in enumerate(order.degrees)
             }
-        )
+            member["order"].update(
+                {
+                    f"Q{degree}_global": order.global_order[k, j]
+                    for j, degree in enumerate(order.degrees)
+                }
+            )
+            if not np.isfinite(order.local_mean[k]).all():
+                member["order"]["note"] = "no sphere of the region has neighbours"
         member["segregation"] = {
             "species_diameters": seg.species_diameters,
-            "counts": seg.counts[b],
-            "mean_height_over_d": seg.mean_height[b] / d,
-            "index": seg.index[b],
+            "counts": seg.counts[k],
+            "mean_height_over_d": seg.mean_height[k] / d,
+            "index": seg.index[k],
         }
-        if growth is not None:
-            member["spherical_growth"] = {
-                "radii_over_d": growth.radii / d,
-                "packing_fraction": growth.packing_fraction[b],
-                "num_centres": growth.num_centres[b],
-                "mean": growth.mean[b],
-                "std": growth.std[b],
-            }
-        if cells is not None:
-            member["voronoi"] = {
-                "mean_local_packing_fraction": cells.mean_local_packing_fraction[b],
-                "region_packing_fraction": cells.region_packing_fraction[b],
-                "mean_num_faces": cells.mean_num_faces[b],
-                "num_cells_used": int(cells.selected[b].sum()),
-                "num_cells_touching_top": int(cells.touches_top[b].sum()),
-                "volume_sum": np.nansum(cells.volume[b]),
-                "container_volume": cells.container_volume[b],
-            }
+        if not np.isfinite(seg.index[k]):
+            member["segregation"]["index_note"] = (
+                f"needs two sphere sizes; this packing has {len(seg.species_diameters)} species"
+            )
+        if options["spherical_growth"]:
+            if growth is None:
+                member["spherical_growth"] = None
+                member["spherical_growth_note"] = failures["spherical_growth"]
+            else:
+                member["spherical_growth"] = {
+                    "radii_over_d": growth.radii / d,
+                    "packing_fraction": growth.packing_fraction[k],
+                    "num_centres": growth.num_centres[k],
+                    "mean": growth.mean[k],
+                    "std": growth.std[k],
+                }
+                if not np.isfinite(growth.mean[k]):
+                    member["spherical_growth"]["note"] = (
+                        "no sample sphere of radius >= d fits inside the bed"
+                    )
+                elif not np.isfinite(growth.std[k]):
+                    member["spherical_growth"]["std_note"] = (
+                        "sample spheres fit inside the bed at one radius only"
+                    )
+        if options["voronoi"]:
+            if cells is None:
+                member["voronoi"] = None
+                member["voronoi_note"] = failures["voronoi"]
+            else:
+                used = int(cells.selected[k].sum())
+                member["voronoi"] = {
+                    "mean_local_packing_fraction": cells.mean_local_packing_fraction[k],
+                    "region_packing_fraction": cells.region_packing_fraction[k],
+                    "mean_num_faces": cells.mean_num_faces[k],
+                    "num_cells_used": used,
+                    "num_cells_touching_top": int(cells.touches_top[k].sum()),
+                    "volume_sum": np.nansum(cells.volume[k]),
+                    "container_volume": cells.container_volume[k],
+                }
+                if used == 0:
+                    member["voronoi"]["note"] = (
+                        "every Voronoi cell of the region reaches the bed top (cells bounded "
+                        "by the container, not by neighbours, are left out)"
+                    )
         members.append(member)
-    return members, tables, packings
+    return members, tables
+
+
+def _padded(rows: list, fill) -> np.ndarray:
+    """Stack arrays whose last axis differs, padding it with ``fill``."""
+    width = max(row.shape[-1] for row in rows)
+    out = []
+    for row in rows:
+        pad = [(0, 0)] * (row.ndim - 1) + [(0, width - row.shape[-1])]
+        out.append(np.pad(row.astype(np.float64), pad, constant_values=fill))
+    return out
+
+
+def _merge_tables(parts: list, num_members: int, packings, options: dict) -> dict:
+    """One set of (B, ...) tables from the tables of each unit group ``(index, tables)``.
+
+    The grids are in units of d, so the units' g(r), g_code and Voronoi grids coincide; the
+    phi(z) grids share their bins and differ only in length (padded with 0 above a slab's bed,
+    where there is no sphere, and NaN for a periodic box); the contact histograms are padded
+    with zero counts.
+    """
+    tolerances = tuple(float(t) for t in np.atleast_1d(options["tolerances"]))
+    longest = max(parts, key=lambda part: len(part[1]["profile_z_over_d"]))[1]
+    merged = {
+        "tolerances": tolerances,
+        "rattlers_removed": bool(options["remove_rattlers"]),
+        "active": packings.active,
+        "profile_z_over_d": longest["profile_z_over_d"],
+        "rdf_r_over_d": parts[0][1]["rdf_r_over_d"],
+        "code_r_over_d": parts[0][1]["code_r_over_d"],
+    }
+    if "voronoi_phi_centres" in parts[0][1]:
+        merged["voronoi_phi_centres"] = parts[0][1]["voronoi_phi_centres"]
+    profile_fill = np.nan if packings.periodic[2] else 0.0
+    fills = {
+        "profile_phi": profile_fill,
+        "coordination_raw": 0,
+        "coordination_clean": 0,
+        "coordination_fraction": 0.0,
+    }
+    for key in (
+        "profile_phi",
+        "rdf_g",
+        "code_g",
+        "code_mean_neighbours",
+        "coordination_raw",
+        "coordination_clean",
+        "coordination_fraction",
+        "nn_ratio",
+        "nn_unique",
+        "region_over_d",
+        "voronoi_density",
+    ):
+        if key not in parts[0][1]:
+            continue
+        if parts[0][1][key] is None:
+            merged[key] = None
+            continue
+        rows = [part[key] for _, part in parts]
+        if key in fills:
+            rows = _padded(rows, fills[key])
+        shape = (num_members,) + rows[0].shape[1:]
+        array = np.empty(shape, dtype=np.result_type(*rows))
+        for (index, _), row in zip(parts, rows, strict=True):
+            array[index] = row
+        merged[key] = array
+    # Nearest-neighbour CDFs on one grid over all members.
+    ratio = merged["nn_ratio"]
+    gaps = ratio[packings.active] - 1.0
+    positive = gaps[gaps > 0]
+    low = max(positive.min(), 1e-16) if len(positive) else 1e-12
+    high = max(gaps.max(), low * 10)
+    merged["nn_gap_grid"] = np.logspace(np.log10(low), np.log10(high), 200)
+    merged["nn_cdf"] = np.array(
+        [
+            np.searchsorted(np.sort(row[np.isfinite(row)] - 1.0), merged["nn_gap_grid"], "right")
+            / np.isfinite(row).sum()
+            for row in ratio
+        ]
+    )
+    return merged
+
+
+def _analyse(packing: dict, options: dict):
+    """Run every analysis on the batch; return (member dicts, tables, packings, units)."""
+    packings = prepare_packings(
+        packing["positions"],
+        packing["diameters"],
+        packing["box"],
+        packing["periodic"],
+        packing["active"],
+        options["reference_diameter"],
+        min_spheres=2,
+    )
+    units = _unit_groups(packings, options["reference_diameter"])
+    members = [None] * packings.num_members
+    parts = []
+    for d, index in units:
+        unit_members, tables = _analyse_unit(packings, index, d, options)
+        for b, member in zip(index, unit_members, strict=True):
+            members[b] = member
+        parts.append((index, tables))
+    tables = _merge_tables(parts, packings.num_members, packings, options)
+    return members, tables, packings, units
 
 
 def _member_tables(tables: dict, b: int) -> dict:
     """The CSV tables of member ``b`` (name -> columns)."""
+    profile = tables["profile_phi"][b]
+    kept = np.isfinite(profile)  # a periodic box's padding bins
     out = {
-        "phi_profile": {"z_over_d": tables["profile_z_over_d"], "phi": tables["profile_phi"][b]},
+        "phi_profile": {"z_over_d": tables["profile_z_over_d"][kept], "phi": profile[kept]},
         "g_r": {"r_over_d": tables["rdf_r_over_d"], "g": tables["rdf_g"][b]},
         "g_code": {
             "r_over_d": tables["code_r_over_d"],
@@ -581,21 +823,23 @@ def _member_tables(tables: dict, b: int) -> dict:
     return out
 
 
-def _ensemble_tables(tables: dict) -> dict:
+def _ensemble_tables(tables: dict, members=None) -> dict:
+    """Mean and std over ``members`` (default all) on the common grids (name -> columns)."""
+    members = slice(None) if members is None else members
     out = {}
-    mean, std = _mean_std(tables["profile_phi"])
+    mean, std = _mean_std(tables["profile_phi"][members])
     out["phi_profile"] = {"z_over_d": tables["profile_z_over_d"], "phi_mean": mean, "phi_std": std}
-    mean, std = _mean_std(tables["rdf_g"])
+    mean, std = _mean_std(tables["rdf_g"][members])
     out["g_r"] = {"r_over_d": tables["rdf_r_over_d"], "g_mean": mean, "g_std": std}
-    mean, std = _mean_std(tables["code_g"])
+    mean, std = _mean_std(tables["code_g"][members])
     out["g_code"] = {"r_over_d": tables["code_r_over_d"], "g_code_mean": mean, "g_code_std": std}
     columns = {"contacts": np.arange(tables["coordination_fraction"].shape[-1])}
     for t, tol in enumerate(tables["tolerances"]):
-        mean, std = _mean_std(tables["coordination_fraction"][:, t])
+        mean, std = _mean_std(tables["coordination_fraction"][members, t])
         columns[f"fraction_mean_{tol:g}"] = mean
         columns[f"fraction_std_{tol:g}"] = std
     out["coordination"] = columns
-    mean, std = _mean_std(tables["nn_cdf"])
+    mean, std = _mean_std(tables["nn_cdf"][members])
     out["nn_cdf"] = {
         "gap": tables["nn_gap_grid"],
         "ratio": 1.0 + tables["nn_gap_grid"],
@@ -603,7 +847,7 @@ def _ensemble_tables(tables: dict) -> dict:
         "probability_std": std,
     }
     if "voronoi_density" in tables:
-        mean, std = _mean_std(tables["voronoi_density"])
+        mean, std = _mean_std(tables["voronoi_density"][members])
         out["voronoi_local_phi"] = {
             "phi": tables["voronoi_phi_centres"],
             "density_mean": mean,
@@ -612,32 +856,240 @@ def _ensemble_tables(tables: dict) -> dict:
     return out
 
 
+def _collect_notes(member_dicts: list):
+    """Notes of undefined member values, gathered for the ensemble (same nesting).
+
+    Every ``<key>_note`` (or ``note``) found in some members becomes one line naming them.
+    """
+    out = {}
+    keys = dict.fromkeys(key for m in member_dicts if isinstance(m, dict) for key in m)
+    for key in keys:
+        values = [(b, m.get(key)) for b, m in enumerate(member_dicts) if isinstance(m, dict)]
+        if key == "note" or key.endswith("_note"):
+            texts = {}
+            for b, text in values:
+                if isinstance(text, str):
+                    texts.setdefault(text, []).append(b)
+            if len(texts) <= 2:
+                out[key] = "; ".join(f"members {ids}: {text}" for text, ids in texts.items())
+            else:  # say it once: the texts differ only in each member's numbers
+                ids = sorted(b for group in texts.values() for b in group)
+                first, where = next(iter(texts.items()))
+                out[key] = (
+                    f"members {ids}: e.g. member {where[0]}: {first} "
+                    f"(each member's own under members[])"
+                )
+        elif any(isinstance(v, dict) for _, v in values):
+            nested = _collect_notes([v if isinstance(v, dict) else {} for _, v in values])
+            if nested:
+                out[key] = nested
+    return out
+
+
+def _merge_notes(ensemble: dict, notes: dict) -> dict:
+    """Put ``notes`` (as from :func:`_collect_notes`) into the ensemble dict, in place."""
+    for key, value in notes.items():
+        if isinstance(value, dict):
+            if isinstance(ensemble.get(key), dict):
+                _merge_notes(ensemble[key], value)
+            else:
+                ensemble[key + "_note" if key != "note" else key] = "; ".join(
+                    f"{inner}: {text}" for inner, text in _flatten_notes(value)
+                )
+        else:
+            ensemble[key] = value
+    return ensemble
+
+
+def _flatten_notes(notes: dict, prefix: str = ""):
+    for key, value in notes.items():
+        if isinstance(value, dict):
+            yield from _flatten_notes(value, f"{prefix}{key}.")
+        else:
+            yield f"{prefix}{key}", value
+
+
+def _summarise(member_dicts: list) -> dict:
+    """Ensemble mean / std / sem / n of the members' numbers, with the notes of undefined ones."""
+    stripped = [
+        {k: v for k, v in m.items() if k not in ("member", "group", "label")} for m in member_dicts
+    ]
+    ensemble = _ensemble(stripped) or {}
+    return _merge_notes(ensemble, _collect_notes(stripped))
+
+
+def _group_rows(member_dicts: list, packing: dict) -> list:
+    """One row per system or schedule: its members, N, d and the ensemble over them."""
+    groups, labels = packing["groups"], packing["labels"]
+    rows = []
+    for group in dict.fromkeys(int(g) for g in groups):
+        index = np.flatnonzero(groups == group)
+        chosen = [member_dicts[b] for b in index]
+        sizes = sorted({m["num_spheres"] for m in chosen})
+        units = sorted({m["reference_diameter"] for m in chosen})
+        rows.append(
+            {
+                "group": group,
+                "label": labels[index[0]],
+                "members": index,
+                "num_members": len(index),
+                "num_spheres": sizes[0] if len(sizes) == 1 else sizes,
+                "diameter": units[0] if len(units) == 1 else units,
+                "ensemble": _summarise(chosen),
+            }
+        )
+    return rows
+
+
+def _stat(row: dict, *keys):
+    entry = row["ensemble"]
+    for key in keys:
+        entry = entry.get(key) if isinstance(entry, dict) else None
+    if not isinstance(entry, dict):
+        return None, None
+    return entry.get("mean"), entry.get("std")
+
+
+_GROUP_QUANTITIES = {
+    "bulk_packing_fraction": ("bulk_packing_fraction",),
+    "region_packing_fraction": ("region_packing_fraction",),
+    "bed_packing_fraction": ("bed_packing_fraction",),
+    "q6_local_mean": ("order", "q6_local_mean"),
+    "voronoi_mean_local_packing_fraction": ("voronoi", "mean_local_packing_fraction"),
+}
+
+
+def _write_group_csv(path: Path, rows: list, tolerances):
+    """``groups.csv``: one line per system / schedule, mean and std over its members."""
+    quantities = dict(_GROUP_QUANTITIES)
+    for tol in tolerances:
+        quantities[f"coordination_{tol:g}"] = ("coordination", f"{tol:g}", "mean")
+    header = ["group", "label", "num_members", "num_spheres", "diameter"]
+    for name in quantities:
+        header += [f"{name}_mean", f"{name}_std"]
+    with open(path, "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(header)
+        for row in rows:
+            line = [row["group"], row["label"], row["num_members"]]
+            for value in (row["num_spheres"], row["diameter"]):
+                line.append(" ".join(f"{v:g}" for v in np.atleast_1d(value)))
+            for keys in quantities.values():
+                line += ["" if v is None else f"{v:.10g}" for v in _stat(row, *keys)]
+            writer.writerow(line)
+
+
+def _plot_groups(axis, rows: list, kind: str):
+    """Packing fractions per system / schedule: mean +- std over its members."""
+    x = np.arange(len(rows))
+    styles = (
+        ("bulk_packing_fraction", "bulk region", "o"),
+        ("region_packing_fraction", "analysis region", "s"),
+        ("bed_packing_fraction", "whole bed", "^"),
+    )
+    for offset, (key, label, marker) in zip((-0.15, 0.0, 0.15), styles, strict=True):
+        stats = [_stat(row, key) for row in rows]
+        mean = np.array([np.nan if m is None else m for m, _ in stats], dtype=float)
+        std = np.array([0.0 if s is None else s for _, s in stats], dtype=float)
+        if np.isfinite(mean).any():
+            axis.errorbar(x + offset, mean, yerr=std, fmt=marker, capsize=3, label=label)
+    names = [row["label"] if len(row["label"]) <= 28 else row["label"][:26] + ".." for row in rows]
+    axis.set_xticks(x, names, rotation=20, ha="right", fontsize=7)
+    axis.set_xlim(-0.6, len(rows) - 0.4)
+    axis.set_ylabel("packing fraction (mean +- std)")
+    axis.set_title(f"packing fraction per {kind}")
+    axis.legend(fontsize=7)
+
+
+_ANALYSIS_NAMES = ("analysis.json", "groups.csv", "phi_by_group.png") + tuple(
+    f"{name}.png" for name in _PLOTS
+)
+
+
+def _check_out_dir(out_dir: Path, name: str) -> None:
+    """Raise ValueError naming ``name`` unless ``out_dir`` is a folder or does not exist."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(
+            f"{name}: {str(out_dir)!r} exists and is not a folder; it must be a folder (the "
+            "analysis writes analysis.json, CSV tables and PNG plots into it)"
+        )
+
+
+def _prepare_out_dir(out_dir: Path, name: str) -> None:
+    """Create ``out_dir``, or clear a previous analysis there (only the files it wrote).
+
+    A previous analysis is known by its ``analysis.json``'s file list; member folders
+    ``members/member_*`` and ``ensemble/`` CSVs of an analysis whose list is lost are removed too,
+    so that re-running over fewer members leaves no stale member. Nothing else is touched.
+    """
+    _check_out_dir(out_dir, name)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise ValueError(f"{name}: cannot create the folder {str(out_dir)!r} ({error})") from None
+    previous = []
+    try:
+        previous = json.loads((out_dir / "analysis.json").read_text()).get("files") or []
+    except (OSError, ValueError, AttributeError):
+        previous = []
+    root = out_dir.resolve()
+    candidates = [out_dir / str(p) for p in previous if isinstance(p, str)]
+    candidates += [out_dir / n for n in _ANALYSIS_NAMES]
+    candidates += list((out_dir / "ensemble").glob("*.csv"))
+    candidates += [
+        p for p in (out_dir / "members").glob("member_*/*") if p.suffix in (".csv", ".png")
+    ]
+    for path in candidates:
+        try:
+            inside = path.resolve().is_relative_to(root)
+        except OSError:
+            continue
+        if inside and path.is_file():
+            path.unlink()
+    for folder in sorted((out_dir / "members").glob("member_*")) + [
+        out_dir / "members",
+        out_dir / "ensemble",
+    ]:
+        try:
+            folder.rmdir()  # only when empty: a user's own files stay
+        except OSError:
+            pass
+
+
 def analyze_run(run_dir, out_dir=None, **options) -> dict:
     """Analyse every member of a run and write ``analysis.json``, CSVs and PNGs.
 
     Args:
-        run_dir: run directory containing ``final.npz``.
-        out_dir: output directory (default ``<run_dir>/analysis``); created if needed.
+        run_dir: run folder containing ``final.npz`` (either layout, see :func:`load_run`).
+        out_dir: output folder (default ``<run_dir>/analysis``); created if needed. A previous
+            analysis there is replaced (its files removed first).
         **options: see :data:`DEFAULT_OPTIONS` (lengths in units of d).
 
     Returns:
-        The dict written to ``analysis.json`` (NaN as None): ``members`` (one dict per
-        member), ``ensemble`` (mean / std / sem / n of every numeric member entry), ``files``.
+        The dict written to ``analysis.json`` (NaN as None, each with a ``*_note`` saying
+        why): ``members`` (one dict per member), ``ensemble`` (mean / std / sem / n of every
+        numeric member entry), ``groups`` (per system or schedule, or None), ``files``.
 
     Raises:
-        ValueError: naming the parameter, for a missing run directory or file, bad arrays or
-            unknown options.
+        ValueError: naming the parameter, for a missing run folder or file, bad arrays,
+            unknown options, or an ``out_dir`` that is not a folder.
 
     Example:
         >>> result = analyze_run("runs/pour", voronoi=False)  # doctest: +SKIP
         >>> result["ensemble"]["bulk_packing_fraction"]["mean"]  # doctest: +SKIP
     """
     options = _check_options(options)
-    packing = load_run(run_dir)
     out_dir = Path(run_dir) / "analysis" if out_dir is None else Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    members, tables, packings = _analyse(packing, options)
+    _check_out_dir(out_dir, "out_dir")  # before the work, which a bad folder would waste
+    packing = load_run(run_dir)
+    members, tables, packings, units = _analyse(packing, options)
+    _prepare_out_dir(out_dir, "out_dir")
     num_members = packings.num_members
+    grouped = packing["groups"] is not None
+    if grouped:
+        for b, member in enumerate(members):
+            member["group"] = int(packing["groups"][b])
+            member["label"] = packing["labels"][b]
     files = []
 
     def write(path: Path, columns: dict):
@@ -651,15 +1103,11 @@ def analyze_run(run_dir, out_dir=None, **options) -> dict:
     for name, columns in _ensemble_tables(tables).items():
         write(out_dir / "ensemble" / f"{name}.csv", columns)
 
-    d = packings.reference_diameter
-    region = (
-        np.nanmean([m["bulk_region_over_d"][0] for m in members]),
-        np.nanmean([m["bulk_region_over_d"][1] for m in members]),
-    )
+    region = tuple(_mean_std(tables["region_over_d"])[0])
     all_members = np.arange(num_members)
-    for name in _PLOTS:
+    for name, plot in _PLOTS.items():
         figure, axes = _figure()
-        _PLOTS[name](axes[0, 0], tables, all_members, region)
+        plot(axes[0, 0], tables, all_members, region)
         path = out_dir / f"{name}.png"
         figure.savefig(path, dpi=110)
         files.append(path.name)
@@ -670,33 +1118,80 @@ def analyze_run(run_dir, out_dir=None, **options) -> dict:
         for b in range(num_members):
             figure, axes = _figure(2, 3, size=(4.2, 3.4))
             for axis, name in zip(axes.ravel()[: len(_PLOTS)], _PLOTS, strict=True):
-                _PLOTS[name](axis, tables, np.array([b]), tuple(members[b]["bulk_region_over_d"]))
+                _PLOTS[name](axis, tables, np.array([b]), tuple(tables["region_over_d"][b]))
             axes.ravel()[-1].set_axis_off()
-            figure.suptitle(
-                f"member {b}: N = {members[b]['num_spheres']}, bulk phi = "
-                f"{members[b]['bulk_packing_fraction']:.4f}"
-            )
+            figure.suptitle(_member_title(members[b]))
             path = out_dir / "members" / f"member_{b:03d}" / "report.png"
             figure.savefig(path, dpi=90)
             files.append(str(path.relative_to(out_dir)))
 
     member_dicts = _json_ready(members)
-    ensemble = _ensemble([{k: v for k, v in m.items() if k != "member"} for m in member_dicts])
+    groups = None
+    if grouped:
+        rows = _json_ready(_group_rows(member_dicts, packing))
+        groups = {"kind": packing["group_kind"], "rows": rows}
+        _write_group_csv(out_dir / "groups.csv", rows, tables["tolerances"])
+        files.append("groups.csv")
+        figure, axes = _figure(size=(max(5.0, 0.9 * len(rows) + 2.0), 4.2))
+        _plot_groups(axes[0, 0], rows, packing["group_kind"])
+        figure.savefig(out_dir / "phi_by_group.png", dpi=110)
+        files.append("phi_by_group.png")
+    single_unit = len(units) == 1
     result = {
         "run_dir": str(Path(run_dir)),
+        "format_version": packing["format_version"],
         "num_members": num_members,
-        "reference_diameter": d,
+        "reference_diameter": units[0][0] if single_unit else None,
         "box": packings.box,
         "periodic": list(packings.periodic),
         "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in options.items()},
+        "region_rule": _REGION_RULE,
         "members": member_dicts,
-        "ensemble": ensemble,
+        "ensemble": _summarise(member_dicts),
+        "groups": groups,
         "run_summary": packing["summary"],
         "files": files + ["analysis.json"],
     }
+    if not single_unit:
+        result["reference_diameter_note"] = (
+            "the members differ in diameter: each member's unit d is its own mean diameter "
+            "(members[].reference_diameter)"
+        )
+    if not grouped:
+        result["groups_note"] = (
+            "no groups: final.npz has no groups or labels, and summary.json names no size-scan "
+            "systems or anneal schedules"
+        )
     result = _json_ready(result)
-    (out_dir / "analysis.json").write_text(json.dumps(result, indent=1, allow_nan=False))
+    text = json.dumps(result, indent=1, allow_nan=False)
+    temporary = out_dir / ".analysis.json.tmp"
+    temporary.write_text(text)
+    os.replace(temporary, out_dir / "analysis.json")
     return result
+
+
+_REGION_RULE = (
+    "Structure (coordination, g(r), q4/q6, Voronoi) is measured over each member's region. "
+    "z periodic: the whole box. Otherwise the bulk region [floor_margin d, top - top_margin d] "
+    "when it leaves at least w = min(min_region_thickness d, top) of the bed; else both margins "
+    "are scaled down by one factor so that exactly w remains (kind 'fitted'); a region with "
+    "fewer than 2 sphere centres becomes the whole bed [0, top]. Bulk quantities are null "
+    "(with a note) where the bulk region does not fit; region_packing_fraction (the region "
+    "used) and bed_packing_fraction ([0, top]) are always given."
+)
+
+
+def _member_title(member: dict) -> str:
+    phi = member["bulk_packing_fraction"]
+    label = f" ({member['label']})" if "label" in member else ""
+    if phi is not None and np.isfinite(phi):
+        value = f"bulk phi = {phi:.4f}"
+    else:
+        value = (
+            f"bulk phi undefined; {member['region']['kind']} region phi = "
+            f"{member['region_packing_fraction']:.4f}"
+        )
+    return f"member {member['member']}{label}: N = {member['num_spheres']}, {value}"
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -760,6 +1255,13 @@ def add_analyze_command(subparsers) -> argparse.ArgumentParser:
         help="bulk region: excluded depth below the bed top [d] (default 2)",
     )
     parser.add_argument(
+        "--min-region-thickness",
+        type=float,
+        default=DEFAULT_OPTIONS["min_region_thickness"],
+        help="least bulk region [d] a bed must leave; a thinner bed gets a region of this "
+        "thickness fitted to its middle (default 1)",
+    )
+    parser.add_argument(
         "--rdf-r-max",
         type=float,
         default=DEFAULT_OPTIONS["rdf_r_max"],
@@ -788,37 +1290,65 @@ def add_analyze_command(subparsers) -> argparse.ArgumentParser:
 
 
 def analyze_command(args: argparse.Namespace) -> int:
-    """Handler of ``hsjax analyze``: run :func:`analyze_run` and print a short summary."""
-    result = analyze_run(
-        args.run_dir,
-        args.out,
-        voronoi=not args.no_voronoi,
-        spherical_growth=not args.no_spherical_growth,
-        remove_rattlers=not args.no_rattler_removal,
-        tolerances=args.tolerances,
-        floor_margin=args.floor_margin,
-        top_margin=args.top_margin,
-        rdf_r_max=args.rdf_r_max,
-        rdf_bin_width=args.rdf_bin_width,
-        profile_bin_width=args.profile_bin_width,
-        member_plots=args.member_plots,
-    )
+    """Handler of ``hsjax analyze``: run :func:`analyze_run` and print a short summary.
+
+    Raises:
+        ValueError: with a one-line message (the CLI prints it), e.g. for an ``--out`` that
+            exists and is not a folder.
+    """
+    out_dir = Path(args.out) if args.out is not None else Path(args.run_dir) / "analysis"
+    _check_out_dir(out_dir, "--out")
+    try:
+        result = analyze_run(
+            args.run_dir,
+            args.out,
+            voronoi=not args.no_voronoi,
+            spherical_growth=not args.no_spherical_growth,
+            remove_rattlers=not args.no_rattler_removal,
+            tolerances=args.tolerances,
+            floor_margin=args.floor_margin,
+            top_margin=args.top_margin,
+            min_region_thickness=args.min_region_thickness,
+            rdf_r_max=args.rdf_r_max,
+            rdf_bin_width=args.rdf_bin_width,
+            profile_bin_width=args.profile_bin_width,
+            member_plots=args.member_plots,
+        )
+    except OSError as error:  # writing the outputs (a full disk, a read-only folder)
+        raise ValueError(
+            f"--out: cannot write the analysis to {str(out_dir)!r} ({error})"
+        ) from None
     ensemble = result["ensemble"]
 
-    def line(label, entry, digits=4):
+    def line(label, entry, digits=4, note=None):
         if entry is None or entry.get("mean") is None:
-            return f"  {label}: n/a"
+            return f"  {label}: n/a" + (f" ({note})" if note else "")
         std = entry.get("std")
         spread = f" +- {std:.{digits}f}" if std is not None else ""
         return f"  {label}: {entry['mean']:.{digits}f}{spread}"
 
     print(f"analysed {result['num_members']} packing(s) from {result['run_dir']}")
-    print(line("bulk packing fraction", ensemble.get("bulk_packing_fraction")))
+    print(
+        line(
+            "bulk packing fraction",
+            ensemble.get("bulk_packing_fraction"),
+            note=ensemble.get("bulk_packing_fraction_note"),
+        )
+    )
+    kinds = sorted({m["region"]["kind"] for m in result["members"]})
+    if not set(kinds) <= {"bulk", "whole_box"}:
+        print(
+            line(
+                f"packing fraction, {'/'.join(kinds)} region",
+                ensemble.get("region_packing_fraction"),
+            )
+        )
+    print(line("whole-bed packing fraction", ensemble.get("bed_packing_fraction")))
     for tol in result["options"]["tolerances"]:
         key = f"{float(tol):g}"
         entry = ensemble.get("coordination", {}).get(key, {}).get("mean")
         print(line(f"coordination (r <= {key} d)", entry, 3))
-    print(line("q6 local mean", ensemble.get("order", {}).get("q6_local_mean")))
+    print(line("q6 local mean", (ensemble.get("order") or {}).get("q6_local_mean")))
     if "voronoi" in ensemble:
         print(
             line(
@@ -826,6 +1356,12 @@ def analyze_command(args: argparse.Namespace) -> int:
                 ensemble["voronoi"].get("mean_local_packing_fraction"),
             )
         )
-    out_dir = args.out if args.out is not None else str(Path(args.run_dir) / "analysis")
+    if result["groups"] is not None:
+        kind = result["groups"]["kind"]
+        print(f"  per {kind} (bulk / region / whole-bed packing fraction, mean over members):")
+        for row in result["groups"]["rows"]:
+            values = [_stat(row, key)[0] for key in _GROUP_QUANTITIES][:3]
+            text = " / ".join("n/a" if v is None else f"{v:.4f}" for v in values)
+            print(f"    {row['label']} ({row['num_members']} members): {text}")
     print(f"wrote {len(result['files'])} files to {out_dir}")
     return 0
