@@ -2,7 +2,7 @@
 
 Sphere j is a neighbour ("contact") of sphere i at tolerance ``t`` when their centre distance
 is at most ``t * (d_i + d_j) / 2`` (polydisperse-aware; ``t d`` for equal spheres). The thesis
-(seed-spec 8.1) used 1.01, 1.05 and 1.10; its histogram dropped spheres with 0 or more than
+used 1.01, 1.05 and 1.10; its histogram dropped spheres with 0 or more than
 12 contacts, whereas here the full distribution is returned.
 
 Counts run over all spheres and periodic images (x, y for a slab; z too for a periodic box);

@@ -8,7 +8,7 @@ All functions broadcast over NumPy arrays and work in any length unit.
   of height ``clip(p - (z - r), 0, 2 r)``; the part inside a **slab** ``[z_lo, z_hi]`` is the
   difference of two such volumes.
 * Two spheres of radii ``a`` and ``b`` whose centres are ``c`` apart intersect in a **lens** of
-  volume (e.g. Weisstein, "Sphere-Sphere Intersection"; seed-spec 8.2)
+  volume (e.g. Weisstein, "Sphere-Sphere Intersection")
 
       V = pi (a + b - c)^2 (c^2 + 2 c b - 3 b^2 + 2 c a + 6 a b - 3 a^2) / (12 c)
 

@@ -16,8 +16,8 @@ C without listing pairs: there the tree is periodic on all axes, the open z axis
 in a period longer than twice its extent plus the cutoff (so it never wraps), which is exact
 with the minimum image for cutoffs up to L / 2; larger cutoffs fall back to the halo records.
 
-Nearest neighbours (seed-spec 8.5)
-----------------------------------
+Nearest neighbours
+------------------
 The thesis's program B.6 took the minimum over a hard-coded 999 partners, sorted the values
 and dropped repeated ones (the two members of a mutual nearest-neighbour pair give the same
 distance), and took the 360th value as the "median". Here the minimum is over all partners for
@@ -439,7 +439,7 @@ def nearest_neighbour_cdf(
     bin_width = check_positive(bin_width, "bin_width")
     if num_bins is None:
         num_bins = max(1, int(np.ceil((values[-1] - start) / bin_width)))
-    # Integer multiples of the bin width (not an accumulated float sum; seed-spec 8.2 trap).
+    # Integer multiples of the bin width: an accumulated float sum can drop the last edge.
     upper_edges = start + bin_width * np.arange(1, int(num_bins) + 1)
     cumulative = np.searchsorted(values, upper_edges, side="right")
     return upper_edges, cumulative, cumulative / count

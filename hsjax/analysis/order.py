@@ -18,7 +18,7 @@ Reported are
   two agree when every sphere has the same number of neighbours (e.g. 12 nearest).
 
 Perfect lattices with 12 nearest neighbours give fcc q6 = 0.574524, q4 = 0.190941 and hcp
-q6 = 0.484761, q4 = 0.097221 (validation.md 4.1).
+q6 = 0.484761, q4 = 0.097221 (as freud computes them).
 """
 
 from __future__ import annotations

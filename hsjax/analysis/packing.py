@@ -75,8 +75,8 @@ __all__ = [
     "spherical_growth_packing_fraction",
 ]
 
-#: Height of the thesis's spherical-growth sample cube centre, 1.36302 in for d = 0.3 in
-#: (seed-spec 8.2), in units of d.
+#: Height of the thesis's spherical-growth sample cube centre, 1.36302 in for d = 0.3 in,
+#: in units of d.
 THESIS_SAMPLE_CENTRE_HEIGHT = 1.36302 / 0.3
 
 
@@ -427,7 +427,7 @@ def cumulative_packing_fraction(
     """The thesis's "plane growth" fraction: sphere volume in ``[0, h]`` over ``Lx Ly h``.
 
     This is the cumulative fraction of the layer from the floor up to the plane ``z = h``
-    (seed-spec 8.3; the thesis's tables C.5 / C.6), with exact spherical caps.
+    (the thesis's tables C.5 / C.6), with exact spherical caps.
 
     Args:
         positions: ``(N, 3)`` or ``(B, N, 3)`` [length].
@@ -625,7 +625,7 @@ def _solid_by_direct_evaluation(origin, num_origins, radius, distance, radii):
 
 
 class SphericalGrowth(NamedTuple):
-    """Spherical-growth packing fractions (seed-spec 8.2).
+    """Spherical-growth packing fractions (the thesis's sample spheres).
 
     Attributes:
         radii: ``(R,)`` sample-sphere radii [length].

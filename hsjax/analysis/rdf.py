@@ -24,8 +24,8 @@ Using ``N_region - 1`` (the other spheres) makes g tend to 1 at large r, as freu
 are no faces and both ways coincide. With side walls (non-periodic x or y), origins closer than
 ``r_max`` to a wall are dropped.
 
-The thesis's g_code (seed-spec 8.4)
------------------------------------
+The thesis's g_code
+-------------------
 Program B.5 binned all pairs (minimum image) in bins ``((j - 1) D, j D]`` of width
 ``D = 0.2 d`` up to ``r_max = Lx`` and printed, at the bin midpoint r_j,
 
@@ -238,7 +238,7 @@ def thesis_radial_distribution(
     r_max=None,
     reference_diameter=None,
 ) -> ThesisRadialDistribution:
-    """The thesis's un-normalised radial distribution g_code (seed-spec 8.4).
+    """The thesis's un-normalised radial distribution g_code.
 
     Args:
         positions: ``(N, 3)`` or ``(B, N, 3)`` [length].
