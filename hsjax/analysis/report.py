@@ -1362,6 +1362,7 @@ def analyze_command(args: argparse.Namespace) -> int:
         for row in result["groups"]["rows"]:
             values = [_stat(row, key)[0] for key in _GROUP_QUANTITIES][:3]
             text = " / ".join("n/a" if v is None else f"{v:.4f}" for v in values)
-            print(f"    {row['label']} ({row['num_members']} members): {text}")
+            label = row["label"] if len(row["label"]) <= 60 else row["label"][:58] + ".."
+            print(f"    {label} ({row['num_members']} members): {text}")
     print(f"wrote {len(result['files'])} files to {out_dir}")
     return 0
