@@ -2,7 +2,7 @@
 
 Sphere j is a neighbour ("contact") of sphere i at tolerance ``t`` when their centre distance
 is at most ``t * (d_i + d_j) / 2`` (polydisperse-aware; ``t d`` for equal spheres). The thesis
-(seed-spec 8.1) used 1.01, 1.05 and 1.10; its histogram dropped spheres with 0 or more than
+used 1.01, 1.05 and 1.10; its histogram dropped spheres with 0 or more than
 12 contacts, whereas here the full distribution is returned.
 
 Counts run over all spheres and periodic images (x, y for a slab; z too for a periodic box);
@@ -120,7 +120,8 @@ def coordination_numbers(
         periodic: three bools.
         active: optional bool mask.
         tolerances: separation tolerances ``t`` (contact when ``r <= t (d_i + d_j) / 2``).
-        z_range: optional ``(z_lo, z_hi)`` [length] selecting the "central" spheres by centre
+        z_range: optional ``(z_lo, z_hi)``, or ``(B, 2)`` one per member, [length]
+            selecting the "central" spheres by centre
             height; default the bulk region.
         floor_margin: bulk region margin above the floor [units of d].
         top_margin: bulk region margin below the bed top [units of d].

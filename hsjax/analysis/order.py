@@ -18,7 +18,7 @@ Reported are
   two agree when every sphere has the same number of neighbours (e.g. 12 nearest).
 
 Perfect lattices with 12 nearest neighbours give fcc q6 = 0.574524, q4 = 0.190941 and hcp
-q6 = 0.484761, q4 = 0.097221 (validation.md 4.1).
+q6 = 0.484761, q4 = 0.097221 (as freud computes them).
 """
 
 from __future__ import annotations
@@ -146,7 +146,8 @@ def steinhardt_order(
         degrees: the l values.
         num_neighbours: use this many nearest neighbours (default 12); ignored with ``cutoff``.
         cutoff: optional neighbour cutoff [units of d] instead of a fixed count (e.g. 1.2).
-        z_range: optional region ``(z_lo, z_hi)`` [length] for the averages; default the bulk
+        z_range: optional region ``(z_lo, z_hi)``, or ``(B, 2)`` one per member, [length]
+            for the averages; default the bulk
             region (the whole box when z is periodic).
         floor_margin: bulk region margin above the floor [units of d].
         top_margin: bulk region margin below the bed top [units of d].
