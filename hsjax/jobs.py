@@ -495,11 +495,11 @@ def _member_groups(recipe, summary, batch):
     of a padded size scan, the schedule of each member of an anneal; ``(None, None)`` otherwise."""
     study = recipe.get("study") or {}
     if study.get("kind") == "size_scan":
-        labels = [f"N={int(n)} d={float(d):g}" for n, d in study["systems"]]
+        labels = [f"N = {int(n)}, d = {float(d):g}" for n, d in study["systems"]]
         return np.asarray(study["members"], np.int64), labels
     if study.get("kind") == "size_scan_job":
         return (np.zeros(batch, np.int64),
-                [f"N={int(study['n'])} d={float(study['diameter']):g}"])
+                [f"N = {int(study['n'])}, d = {float(study['diameter']):g}"])
     anneals = [p for p in summary.get("protocols", []) if p["kind"] == "anneal"]
     if anneals:
         return np.asarray(anneals[-1]["schedule_of_member"], np.int64), [s["label"] for s in anneals[-1]["schedules"]]

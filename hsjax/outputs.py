@@ -43,6 +43,7 @@ from __future__ import annotations
 import fnmatch
 import os
 import shutil
+import zipfile
 from typing import Dict, Optional, Sequence
 
 import numpy as np
@@ -279,44 +280,109 @@ def write_final(path, positions, diameters, box, periodic, active=None, *, group
     io_lib.write_npz(path, **arrays)
 
 
-def read_final(path) -> dict:
-    """Read a ``final.npz`` of this format or an older one: ``positions`` (B, N, 3) float64,
-    ``diameters`` (B, N), ``active`` (B, N), ``box`` (3,), ``periodic`` (3,) tuple,
-    ``groups`` (B,) or None, ``labels`` list or None, ``format_version`` (0: before versions).
+_REQUIRED = ("positions", "box", "periodic")
 
-    Raises:
-        ValueError: naming the file and what is wrong with it.
-    """
-    path = os.fspath(path)
+
+def _read_arrays(path: str) -> dict:
+    """Every array of ``path``; an optional array that cannot be read (a pickled one, say) is
+    left out rather than failing the whole file."""
+    arrays = {}
     try:
         with np.load(path, allow_pickle=False) as data:
-            arrays = {key: data[key] for key in data.files}
-    except (OSError, ValueError, EOFError) as exc:
-        reason = "not a valid .npz (zip) archive" if "pickle" in str(exc) or "zip" in str(exc).lower() \
-            else str(exc)
-        raise ValueError(f"{path!r}: cannot read final.npz ({reason})") from None
-    missing = [k for k in ("positions", "diameters", "box", "periodic") if k not in arrays]
-    if missing:
-        raise ValueError(f"{path!r}: final.npz lacks {missing} (has {sorted(arrays)})")
-    positions = np.asarray(arrays["positions"], np.float64)
+            for key in data.files:
+                try:
+                    arrays[key] = data[key]
+                except ValueError:
+                    if key in _REQUIRED or key in ("diameters", "member_diameters"):
+                        raise
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as error:
+        reason = "not a valid .npz (zip) archive" if isinstance(error, zipfile.BadZipFile) or "pickle" in str(
+            error) else str(error)
+        raise ValueError(f"run_dir: cannot read {path!r} ({reason})") from None
+    return arrays
+
+
+def _member_diameters(arrays: dict, num_members: int, num_slots: int) -> np.ndarray:
+    """(B, N) diameters of each member: format 1's ``diameters`` (B, N), or before versions
+    ``member_diameters`` (B, N) where present (padded scans stored per-slot diameters of the
+    largest system, grouped scans one per system, under ``diameters``), else ``diameters`` (N,)."""
+    shapes = ((num_slots,), (num_members, num_slots))
+    if "member_diameters" in arrays:
+        name = "member_diameters"
+    elif "diameters" in arrays:
+        name = "diameters"
+    else:
+        raise ValueError(f"final.npz: missing array 'diameters' (has {sorted(arrays)})")
+    diameters = np.asarray(arrays[name], dtype=np.float64)
+    if diameters.shape not in shapes:
+        raise ValueError(f"{name}: expected shape ({num_slots},) or ({num_members}, {num_slots}) to match "
+                         f"positions ({num_members}, {num_slots}, 3), got {diameters.shape}")
+    return np.array(np.broadcast_to(diameters, (num_members, num_slots)))
+
+
+def _groups(arrays: dict, num_members: int):
+    """``(groups (B,) int or None, labels: one name per member or None)`` of ``final.npz``:
+    ``labels`` is (G,), one name per group (format 1), or (B,), one per member."""
+    groups = arrays.get("groups", arrays.get("members"))  # before versions: grouped scans' "members"
+    if groups is not None:
+        name = "groups" if "groups" in arrays else "members"
+        groups = np.asarray(groups)
+        if groups.shape != (num_members,) or groups.dtype.kind not in "iu" or (num_members and groups.min() < 0):
+            raise ValueError(f"{name}: expected ({num_members},) non-negative ints (the group of each member), "
+                             f"got shape {groups.shape} dtype {groups.dtype}")
+        groups = groups.astype(np.int64)
+    labels = arrays.get("labels")
+    if labels is None:
+        return groups, None
+    labels = [str(label) for label in np.atleast_1d(labels)]
+    if groups is not None and len(labels) == int(groups.max()) + 1:
+        return groups, [labels[g] for g in groups]
+    if len(labels) == num_members:
+        if groups is None:  # group the members by name, in order of first appearance
+            names = list(dict.fromkeys(labels))
+            groups = np.array([names.index(label) for label in labels], dtype=np.int64)
+        return groups, labels
+    raise ValueError(f"labels: expected one name per group ({0 if groups is None else int(groups.max()) + 1}) "
+                     f"or per member ({num_members}), got {len(labels)}")
+
+
+def read_final(path) -> dict:
+    """Read a ``final.npz`` of this format or an older one.
+
+    Returns:
+        ``format_version`` (0: before versions), ``positions`` (B, N, 3) float64, ``diameters``
+        (B, N) of each member, ``active`` (B, N) or None, ``box`` (3,), ``periodic`` (3,)
+        array, ``groups`` (B,) or None, ``labels`` (one name per member) or None.
+
+    Raises:
+        ValueError: naming the file or the array and what is wrong with it, or a format newer
+            than :data:`FORMAT_VERSION`.
+    """
+    path = os.fspath(path)
+    arrays = _read_arrays(path)
+    for key in _REQUIRED:
+        if key not in arrays:
+            raise ValueError(f"final.npz: missing array {key!r} (has {sorted(arrays)})")
+    version = 0
+    if "format_version" in arrays:
+        try:
+            version = int(np.asarray(arrays["format_version"]).reshape(()))
+        except (TypeError, ValueError):
+            raise ValueError(f"format_version: expected an integer scalar, got {arrays['format_version']!r}") \
+                from None
+        if version > FORMAT_VERSION:
+            raise ValueError(f"format_version: final.npz is in format {version}; this hsjax reads formats up to "
+                             f"{FORMAT_VERSION}")
+    positions = np.asarray(arrays["positions"], dtype=np.float64)
     if positions.ndim == 2:
         positions = positions[None]
     if positions.ndim != 3 or positions.shape[-1] != 3:
-        raise ValueError(f"{path!r}: positions: expected shape (B, N, 3), got {arrays['positions'].shape}")
+        raise ValueError(f"positions: expected shape (B, N, 3) in final.npz, got {arrays['positions'].shape}")
     batch, n = positions.shape[:2]
-    version = int(arrays["format_version"]) if "format_version" in arrays else 0
-    diameters = arrays.get("member_diameters", arrays["diameters"])  # version 0 kept them there
-    diameters = np.asarray(diameters, np.float64)
-    if diameters.shape not in ((n,), (batch, n)):
-        raise ValueError(f"{path!r}: diameters: expected shape ({n},) or ({batch}, {n}) to match positions "
-                         f"{positions.shape}, got {diameters.shape}")
     active = arrays.get("active")
-    active = np.ones((batch, n), bool) if active is None else np.broadcast_to(np.asarray(active, bool), (batch, n))
-    groups = arrays.get("groups", arrays.get("members"))  # version 0 grouped scans: "members"
-    labels = arrays.get("labels")
-    return dict(format_version=version, positions=positions,
-                diameters=np.array(np.broadcast_to(diameters, (batch, n))), active=np.array(active),
-                box=np.asarray(arrays["box"], np.float64),
-                periodic=tuple(bool(v) for v in np.asarray(arrays["periodic"])),
-                groups=None if groups is None else np.asarray(groups, np.int64),
-                labels=None if labels is None else [str(v) for v in labels])
+    if active is not None and np.ndim(active) == 1:
+        active = np.broadcast_to(active, (batch, n))
+    groups, labels = _groups(arrays, batch)
+    return dict(format_version=version, positions=positions, diameters=_member_diameters(arrays, batch, n),
+                active=None if active is None else np.asarray(active), box=np.asarray(arrays["box"], np.float64),
+                periodic=np.asarray(arrays["periodic"]), groups=groups, labels=labels)

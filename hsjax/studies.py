@@ -761,7 +761,7 @@ def _write_grouped_outputs(folder, result, runs, specs):
     final = positions.astype(np.asarray(result.jobs[0].ensemble.state.positions).dtype)
     outputs.write_final(stage("final.npz"), final, diameters, box, np.asarray(scene.periodic), active,
                         groups=np.asarray(result.members),
-                        labels=[f"N={int(n)} d={float(d):g}" for n, d in result.systems])
+                        labels=[f"N = {int(n)}, d = {float(d):g}" for n, d in result.systems])
     members = np.arange(batch)
     _atomic(stage("final.gsd"), lambda p: trajectory.write_gsd(
         p, final, diameters, box, active=active, masses=masses, sweeps=sweeps, members=members, energies=energies))

@@ -219,6 +219,6 @@ def test_grouped_scan_overwrite_removes_the_old_systems(tmp_path):
     assert not (out / "system_01_n12").exists() and (out / "system_00_n10" / "final.npz").is_file()
     final = outputs.read_final(out / "final.npz")
     assert final["diameters"].shape == (1, 10) and np.allclose(final["diameters"], 0.5)
-    assert final["labels"] == ["N=10 d=0.5"] and final["groups"].tolist() == [0]
+    assert final["labels"] == ["N = 10, d = 0.5"] and final["groups"].tolist() == [0]
     table = _strict_json(out / "summary.json")["size_scan"][0]["bulk_packing_fraction"]
     assert table["std"] is None and "one member" in table["note"]

@@ -19,89 +19,17 @@ or the last anneal's ``schedule_of_member`` with its ``schedules[].label``.
 from __future__ import annotations
 
 import json
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
+from ..outputs import FORMAT_VERSION, read_final
 from ._inputs import prepare_packings
 
 __all__ = ["SUPPORTED_FORMAT_VERSION", "load_run"]
 
-#: The newest ``final.npz`` format this module reads.
-SUPPORTED_FORMAT_VERSION = 1
-
-_REQUIRED = ("positions", "box", "periodic")
-
-
-def _read_arrays(path: Path) -> dict:
-    """Every array of ``path``; an optional array that cannot be read (say, a pickled
-    ``labels``) is left out rather than failing the whole run."""
-    arrays = {}
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            for key in data.files:
-                try:
-                    arrays[key] = data[key]
-                except ValueError:
-                    if key in _REQUIRED or key in ("diameters", "member_diameters"):
-                        raise
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as error:
-        # a truncated or foreign file
-        raise ValueError(f"run_dir: cannot read {str(path)!r} ({error})") from None
-    return arrays
-
-
-def _member_diameters(arrays: dict, num_members: int, num_slots: int) -> np.ndarray:
-    """(B, N) diameters of each member (see the module docstring for the accepted layouts)."""
-    shapes = ((num_slots,), (num_members, num_slots))
-    if "member_diameters" in arrays:
-        name = "member_diameters"
-    elif "diameters" in arrays:
-        name = "diameters"
-    else:
-        raise ValueError(f"final.npz: missing array 'diameters' (has {sorted(arrays)})")
-    diameters = np.asarray(arrays[name], dtype=np.float64)
-    if diameters.shape not in shapes:
-        raise ValueError(
-            f"{name}: expected shape ({num_slots},) or ({num_members}, {num_slots}) to match "
-            f"positions ({num_members}, {num_slots}, 3), got {diameters.shape}"
-        )
-    return np.array(np.broadcast_to(diameters, (num_members, num_slots)))
-
-
-def _groups_from_arrays(arrays: dict, num_members: int):
-    """(groups (B,) int or None, labels list of B strings or None) from ``final.npz``."""
-    groups = arrays.get("groups", arrays.get("members"))
-    if groups is not None:
-        name = "groups" if "groups" in arrays else "members"
-        groups = np.asarray(groups)
-        if (
-            groups.shape != (num_members,)
-            or groups.dtype.kind not in "iu"
-            or (num_members and groups.min() < 0)
-        ):
-            raise ValueError(
-                f"{name}: expected ({num_members},) non-negative ints (the group of each "
-                f"member), got shape {groups.shape} dtype {groups.dtype}"
-            )
-        groups = groups.astype(np.int64)
-    labels = arrays.get("labels")
-    if labels is None:
-        return groups, None
-    labels = [str(label) for label in np.atleast_1d(labels)]
-    if groups is not None and len(labels) == int(groups.max()) + 1:
-        return groups, [labels[g] for g in groups]  # one name per group (format 1)
-    if len(labels) == num_members:
-        if groups is None:  # group the members by name, in order of first appearance
-            names = list(dict.fromkeys(labels))
-            groups = np.array([names.index(label) for label in labels], dtype=np.int64)
-        return groups, labels
-    raise ValueError(
-        f"labels: expected one name per group ({0 if groups is None else int(groups.max()) + 1}) "
-        f"or per member ({num_members}), got {len(labels)}"
-    )
-
+#: The newest ``final.npz`` format this module reads (that of :mod:`hsjax.outputs`).
+SUPPORTED_FORMAT_VERSION = FORMAT_VERSION
 
 def _last_anneal(summary: dict):
     protocols = summary.get("protocols") if isinstance(summary, dict) else None
@@ -165,37 +93,12 @@ def load_run(run_dir) -> dict:
     path = run_dir / "final.npz"
     if not path.is_file():
         raise ValueError(f"run_dir: {str(run_dir)!r} has no final.npz")
-    arrays = _read_arrays(path)
-    for key in _REQUIRED:
-        if key not in arrays:
-            raise ValueError(f"final.npz: missing array {key!r} (has {sorted(arrays)})")
-    version = 0
-    if "format_version" in arrays:
-        try:
-            version = int(np.asarray(arrays["format_version"]).reshape(()))
-        except (TypeError, ValueError):
-            raise ValueError(
-                f"format_version: expected an integer scalar, got {arrays['format_version']!r}"
-            ) from None
-        if version > SUPPORTED_FORMAT_VERSION:
-            raise ValueError(
-                f"format_version: final.npz is in format {version}; this hsjax reads formats "
-                f"up to {SUPPORTED_FORMAT_VERSION}"
-            )
-    positions = np.asarray(arrays["positions"], dtype=np.float64)
-    if positions.ndim == 2:
-        positions = positions[None]
-    if positions.ndim != 3 or positions.shape[-1] != 3:
-        raise ValueError(
-            f"positions: expected shape (B, N, 3) in final.npz, got {arrays['positions'].shape}"
-        )
-    num_members, num_slots = positions.shape[:2]
-    diameters = _member_diameters(arrays, num_members, num_slots)
-    active = arrays.get("active")
-    if active is not None and np.ndim(active) == 1:
-        active = np.broadcast_to(active, (num_members, num_slots))
+    final = read_final(path)  # the run-folder contract's reader (both layouts)
+    positions, diameters, active = final["positions"], final["diameters"], final["active"]
+    num_members = positions.shape[0]
+    version = final["format_version"]
     # Full validation (shapes against each other, NaN, signs) with the parameter names.
-    packings = prepare_packings(positions, diameters, arrays["box"], arrays["periodic"], active)
+    packings = prepare_packings(positions, diameters, final["box"], final["periodic"], active)
 
     summary = None
     summary_path = run_dir / "summary.json"
@@ -204,7 +107,7 @@ def load_run(run_dir) -> dict:
             summary = json.loads(summary_path.read_text())
         except (OSError, ValueError):
             summary = None  # the summary is informative only; analysis does not need it
-    groups, labels = _groups_from_arrays(arrays, num_members)
+    groups, labels = final["groups"], final["labels"]
     summary_groups, names, summary_kind = _groups_from_summary(summary, num_members)
     if groups is None:
         groups = summary_groups
@@ -217,7 +120,7 @@ def load_run(run_dir) -> dict:
     return {
         "positions": positions,
         "diameters": diameters,
-        "box": np.asarray(arrays["box"], dtype=np.float64),
+        "box": final["box"],
         "periodic": packings.periodic,
         "active": np.array(packings.active),
         "format_version": version,
