@@ -1,0 +1,135 @@
+"""Every study end to end, as a user chains it: a command with ``--out``, then ``hsjax analyze`` on
+its folder, then the files another tool reads (GSD).
+
+Tiny beds (tens of spheres, tens of sweeps): every one is thinner than the bulk region's margins,
+which is the hard case for the analysis (bulk values undefined with a reason, a fitted region
+stated, everything else given).
+"""
+
+import contextlib
+import io
+import json
+
+import gsd.hoomd
+import numpy as np
+import pytest
+
+from hsjax import outputs
+from hsjax.cli import main
+
+BOX = ["--box", "2", "2", "4"]
+POUR = ["--max-sweeps", "400", "--window", "50"]
+QUIET = ["--no-progress"]
+
+SCENE_FILE = """
+n = 24
+box = [2.0, 2.0, 4.0]
+diameter = 0.5
+seed = 5
+[[protocol]]
+kind = "pour"
+window = 50
+max_sweeps = 400
+[[protocol]]
+kind = "shake"
+cycles = 1
+passes = 10
+[[protocol]]
+kind = "sample"
+sweeps = 20
+every = 10
+"""
+
+
+def _cli(argv):
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(argv)
+    assert "Traceback" not in err.getvalue()
+    return code, out.getvalue(), err.getvalue()
+
+
+def _strict(path):
+    def refuse(token):
+        raise AssertionError(f"{path}: {token} is not JSON")
+
+    return json.loads(path.read_text(), parse_constant=refuse)
+
+
+def _analyse(folder, members, diameters):
+    """``hsjax analyze FOLDER``; check every member with its own diameter, the bulk values null
+    with a reason (thin beds), the region stated and the plots written. Returns analysis.json."""
+    code, _, err = _cli(["analyze", str(folder)])
+    assert code == 0, err
+    result = _strict(folder / "analysis" / "analysis.json")
+    assert len(result["members"]) == members
+    for member, d in zip(result["members"], diameters):
+        assert member["reference_diameter"] == pytest.approx(d)
+        assert member["bulk_packing_fraction"] is None and member["bulk_packing_fraction_note"]
+        assert member["region"]["kind"] in ("fitted", "whole_bed") and member["region"]["description"]
+        assert 0.05 < member["bed_packing_fraction"] < 0.65
+        assert member["coordination"] and member["order"]
+    for plot in ("phi_profile.png", "g_r.png", "coordination.png"):
+        assert (folder / "analysis" / plot).stat().st_size > 1000
+    return result
+
+
+def _gsd_frames(path):
+    with gsd.hoomd.open(str(path), "r") as trajectory:
+        return [(frame.particles.N, np.array(frame.particles.diameter)) for frame in trajectory]
+
+
+def test_pour_then_analyze_then_gsd(tmp_path):
+    out = tmp_path / "pour"
+    code, _, err = _cli(["pour", "--n", "30", "--diameter", "0.5", *BOX, *POUR, "--replicas", "2", *QUIET,
+                         "--out", str(out)])
+    assert code == 0, err
+    _analyse(out, 2, [0.5, 0.5])
+    assert [(n, float(d.max())) for n, d in _gsd_frames(out / "final.gsd")] == [(30, 0.5), (30, 0.5)]
+
+
+def test_run_with_a_protocol_list_then_analyze(tmp_path):
+    scene = tmp_path / "scene.toml"
+    scene.write_text(SCENE_FILE)
+    out = tmp_path / "run"
+    code, _, err = _cli(["run", str(scene), "--out", str(out), *QUIET])
+    assert code == 0, err
+    summary = _strict(out / "summary.json")
+    assert [p["kind"] for p in summary["protocols"]] == ["pour", "shake", "sample"]
+    _analyse(out, 1, [0.5])
+    with np.load(out / "samples.npz") as samples:
+        assert samples["positions"].shape == (1, 2, 24, 3)
+    assert (out / "cycles.csv").is_file() and len(_gsd_frames(out / "trajectory" / "member_000.gsd")) >= 4
+
+
+def test_anneal_two_schedules_then_analyze_per_schedule(tmp_path):
+    out = tmp_path / "anneal"
+    code, text, err = _cli(["anneal", "--n", "20", "--diameter", "0.5", *BOX, "--replicas", "2",
+                            "--schedules", "constant:value=0.2,sweeps=150", "linear:start=0.4,end=0,sweeps=150",
+                            "--quench", "50", "--chunk", "100", *QUIET, "--out", str(out)])
+    assert code == 0, err
+    assert text.count("schedule            ") == 2
+    result = _analyse(out, 4, [0.5] * 4)
+    groups = result["groups"]
+    assert groups["kind"] == "schedule" and [row["members"] for row in groups["rows"]] == [[0, 1], [2, 3]]
+    final = outputs.read_final(out / "final.npz")
+    assert final["groups"].tolist() == [0, 0, 1, 1] and len(set(final["labels"])) == 2
+
+
+@pytest.mark.parametrize("layout", ["padded", "grouped"])
+def test_scan_then_analyze_per_system_with_own_diameters(tmp_path, layout):
+    out = tmp_path / layout
+    code, text, err = _cli(["scan", "--systems", "12:0.5,20:0.4", *BOX, "--replicas", "2", *POUR,
+                            "--layout", layout, *QUIET, "--out", str(out)])
+    assert code == 0, err
+    assert "N = 12" in text and "N = 20" in text
+    result = _analyse(out, 4, [0.5, 0.5, 0.4, 0.4])
+    rows = result["groups"]["rows"]
+    assert result["groups"]["kind"] == "system"
+    assert [(row["num_spheres"], row["members"]) for row in rows] == [(12, [0, 1]), (20, [2, 3])]
+    assert [row["diameter"] for row in rows] == pytest.approx([0.5, 0.4])  # float32 runs
+    # the members' own sphere counts and diameters reach the GSD file too
+    frames = _gsd_frames(out / "final.gsd")
+    assert [(n, round(float(d.max()), 6)) for n, d in frames] == [(12, 0.5), (12, 0.5), (20, 0.4), (20, 0.4)]
+    table = (out / "size_scan.csv").read_text().splitlines()
+    assert len(table) == 3 and table[1].startswith("12,0.5,")
