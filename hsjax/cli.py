@@ -496,7 +496,7 @@ def _run_scan(args) -> dict:
 
 
 def _run_file(args) -> dict:
-    from .config import load_scene_file
+    from .config import ScanSpec, load_scene_file
     from .jobs import execute, resume
 
     every = args.checkpoint_every
@@ -507,6 +507,9 @@ def _run_file(args) -> dict:
             raise ValueError(f"--trace-every: a resumed run keeps the trace interval it was started with "
                              f"(stored in its checkpoint); drop --trace-every {args.trace_every}")
         spec = load_scene_file(args.scene) if args.scene else None
+        if isinstance(spec, ScanSpec):
+            raise ValueError("--resume: a size scan resumes from the recipe stored in its folder; drop the scene "
+                             f"file {args.scene!r}")
         return resume(args.resume, spec, replicas=args.replicas, out_dir=args.out,
                       progress=not args.no_progress, checkpoint_every=every, overwrite=args.overwrite)
     if args.scene is None:
@@ -514,10 +517,18 @@ def _run_file(args) -> dict:
     if args.out is None:
         raise ValueError("run: --out DIR is required (the output folder)")
     spec = load_scene_file(args.scene)
+    trace_every = DEFAULT_TRACE_EVERY if args.trace_every is None else args.trace_every
+    checkpoint_every = DEFAULT_CHECKPOINT_EVERY if every is None else every
+    if isinstance(spec, ScanSpec):  # a study in one file: the size scan it describes
+        from .studies import size_scan
+
+        options = spec.size_scan_arguments()
+        if args.replicas is not None:
+            options["replicas"] = args.replicas
+        return size_scan(**options, out_dir=args.out, progress=not args.no_progress, trace_every=trace_every,
+                         checkpoint_every=checkpoint_every, overwrite=args.overwrite).summary
     return execute(spec, args.out, replicas=args.replicas, progress=not args.no_progress,
-                   trace_every=DEFAULT_TRACE_EVERY if args.trace_every is None else args.trace_every,
-                   checkpoint_every=DEFAULT_CHECKPOINT_EVERY if every is None else every,
-                   overwrite=args.overwrite)
+                   trace_every=trace_every, checkpoint_every=checkpoint_every, overwrite=args.overwrite)
 
 
 def main(argv=None) -> int:

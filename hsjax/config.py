@@ -66,6 +66,7 @@ __all__ = [
     "InitSpec",
     "ProtocolSpec",
     "RunSpec",
+    "ScanSpec",
     "check_integer",
     "check_number",
     "check_protocols",
@@ -82,7 +83,12 @@ SCENE_KEYS = {
     "temperature", "thermal", "max_move", "masses", "reference_diameter", "dtype", "strategy",
     "neighbour_skin", "neighbour_list",
 }
-TOP_KEYS = SCENE_KEYS | {"seed", "init", "protocol", "replicas"}
+TOP_KEYS = SCENE_KEYS | {"seed", "init", "protocol", "replicas", "scan"}
+# A size scan ([scan] table): every system's n and diameter come from its systems list, its
+# starts from random insertion per system, its delta from max_move_fraction * d.
+SCAN_KEYS = {"systems", "layout", "workers", "max_move_fraction"}
+SCAN_TOP_KEYS = {"box", "temperature", "thermal", "dtype", "strategy", "seed", "replicas", "protocol", "scan"}
+SCAN_LAYOUTS = ("auto", "padded", "grouped")
 INIT_METHODS = {
     "random": {"max_attempts"},
     "lattice": {"spacing"},
@@ -142,6 +148,43 @@ class RunSpec:
     seed: int
     replicas: int = 1
     source: Optional[str] = None
+
+
+@dataclasses.dataclass(frozen=True)
+class ScanSpec:
+    """A parsed scene file with a ``[scan]`` table: a size scan, run by
+    :func:`hsjax.studies.size_scan` (``hsjax run`` does).
+
+    Attributes:
+        systems: ``[(n, diameter), ...]``.
+        box: ``(Lx, Ly, H)`` shared by every system [length].
+        protocols: the protocol list every system runs.
+        seed: the scan's seed; replicas: members per system.
+        temperature, thermal, dtype, strategy: the systems' common scene settings.
+        layout: ``"auto"``, ``"padded"`` or ``"grouped"``; workers: grouped threads (None: auto).
+        max_move_fraction: each system's delta / d.
+    """
+
+    systems: list
+    box: tuple
+    protocols: List[ProtocolSpec]
+    seed: int
+    replicas: int = 1
+    temperature: float = 0.0
+    thermal: Optional[bool] = None
+    dtype: str = "float32"
+    strategy: str = "sequential"
+    layout: str = "auto"
+    workers: Optional[int] = None
+    max_move_fraction: float = 1.0 / 6.0
+    source: Optional[str] = None
+
+    def size_scan_arguments(self) -> dict:
+        """The keyword arguments of :func:`hsjax.studies.size_scan` this file asks for."""
+        return dict(systems=list(self.systems), box=tuple(self.box), replicas=self.replicas, seed=self.seed,
+                    protocols=[dict(kind=p.kind, **p.options) for p in self.protocols],
+                    temperature=self.temperature, thermal=self.thermal, dtype=self.dtype, strategy=self.strategy,
+                    layout=self.layout, workers=self.workers, max_move_fraction=self.max_move_fraction)
 
 
 def _int(key, value, low=0, high=MAX_COUNT):
@@ -282,10 +325,13 @@ def _check_pour_options(where, options):
         raise ConfigError(f"{where}.fortran_mean: expected true or false, got {options['fortran_mean']!r}")
 
 
-def parse_config(data: dict, source: Optional[str] = None) -> RunSpec:
-    """Validate a parsed TOML document and build the :class:`RunSpec`."""
+def parse_config(data: dict, source: Optional[str] = None):
+    """Validate a parsed TOML document and build the :class:`RunSpec` (a :class:`ScanSpec` when
+    it has a ``[scan]`` table)."""
     if not isinstance(data, dict):
         raise ConfigError("scene file: expected a TOML table at the top level")
+    if "scan" in data:
+        return _parse_scan(data, source)
     unknown = set(data) - TOP_KEYS
     if unknown:
         raise ConfigError(f"unknown key(s) {sorted(unknown)}; allowed: {sorted(TOP_KEYS)}")
@@ -347,6 +393,69 @@ def parse_config(data: dict, source: Optional[str] = None) -> RunSpec:
     check_protocols(scene, specs)
     return RunSpec(scene=scene, init=InitSpec(method, init_options), protocols=specs, seed=seed,
                    replicas=replicas, source=source)
+
+
+def _parse_scan(data: dict, source: Optional[str]) -> ScanSpec:
+    """The ``[scan]`` form of a scene file (see :class:`ScanSpec`)."""
+    scan = data["scan"]
+    if not isinstance(scan, dict):
+        raise ConfigError(f"scan: expected a table ([scan] with systems = [[n, d], ...]), got {scan!r}")
+    unknown = sorted(set(scan) - SCAN_KEYS)
+    if unknown:
+        raise ConfigError(f"scan: unknown key(s) {unknown}; allowed: {sorted(SCAN_KEYS)}")
+    systems = scan.get("systems")
+    if not isinstance(systems, list) or not systems:
+        raise ConfigError(f"scan.systems: expected a non-empty list of [n, diameter] pairs, got {systems!r}")
+    parsed = []
+    for i, item in enumerate(systems):
+        if not isinstance(item, list) or len(item) != 2:
+            raise ConfigError(f"scan.systems[{i}]: expected [n, diameter], got {item!r}")
+        parsed.append((_int(f"scan.systems[{i}][0] (n)", item[0], low=1),
+                       _number(f"scan.systems[{i}][1] (diameter)", item[1], low=0.0, strict=True)))
+    layout = scan.get("layout", "auto")
+    if layout not in SCAN_LAYOUTS:
+        raise ConfigError(f"scan.layout: must be one of {SCAN_LAYOUTS}, got {layout!r}")
+    workers = scan.get("workers")
+    if workers is not None:
+        workers = _int("scan.workers", workers, low=1, high=1024)
+        if layout == "padded":
+            raise ConfigError("scan.workers: sets the threads of the grouped layout; this scan is padded "
+                              "(one ensemble in one call), so drop workers or set layout = 'grouped'")
+    fraction = _number("scan.max_move_fraction", scan.get("max_move_fraction", 1.0 / 6.0), low=0.0, strict=True)
+    if fraction > 0.5:
+        raise ConfigError(f"scan.max_move_fraction: expected delta / d in (0, 0.5], got {fraction:g}")
+    if "box" not in data:
+        raise ConfigError("box: missing (required)")
+    foreign = sorted(set(data) - SCAN_TOP_KEYS)
+    if foreign:
+        raise ConfigError(f"{foreign[0]}: not used by a size scan ([scan]), so it would be ignored: every system "
+                          "takes n and diameter from scan.systems, delta from scan.max_move_fraction and a random "
+                          f"start; a scan file takes {sorted(SCAN_TOP_KEYS)}")
+    common = {k: data[k] for k in ("temperature", "thermal", "dtype", "strategy") if k in data}
+    for key in ("dtype", "strategy"):
+        if key in common and not isinstance(common[key], str):
+            raise ConfigError(f"{key}: expected a string, got {common[key]!r}")
+    protocols = data.get("protocol", [{"kind": "pour"}])
+    if not isinstance(protocols, list) or not protocols:
+        raise ConfigError("protocol: expected a non-empty list of [[protocol]] tables")
+    specs = [_check_protocol(i, entry) for i, entry in enumerate(protocols)]
+    for i, (n, d) in enumerate(parsed):  # every system's scene and protocols, before any compile
+        try:
+            scene = Scene.create(n, data["box"], d, max_move=fraction * d, **common)
+        except SceneError as exc:
+            raise ConfigError(f"scan.systems[{i}] (n = {n}, d = {d:g}): {exc}") from None
+        except TypeError as exc:
+            raise ConfigError(f"scene: {exc}") from None
+        try:
+            check_protocols(scene, specs)
+        except ConfigError as exc:
+            raise ConfigError(f"scan.systems[{i}] (n = {n}, d = {d:g}): {exc}") from None
+    return ScanSpec(systems=parsed, box=tuple(float(v) for v in data["box"]), protocols=specs,
+                    seed=check_seed("seed", data.get("seed", 0)),
+                    replicas=_int("replicas", data.get("replicas", 1), low=1),
+                    temperature=float(common.get("temperature", 0.0)), thermal=common.get("thermal"),
+                    dtype=common.get("dtype", "float32"), strategy=common.get("strategy", "sequential"),
+                    layout=layout, workers=workers, max_move_fraction=fraction, source=source)
 
 
 def check_protocols(scene, specs) -> None:
@@ -414,8 +523,9 @@ def _plain(value):
     return value
 
 
-def load_scene_file(path) -> RunSpec:
-    """Read and validate a TOML scene file."""
+def load_scene_file(path):
+    """Read and validate a TOML scene file: a :class:`RunSpec`, or a :class:`ScanSpec` for a
+    size scan (a ``[scan]`` table)."""
     path = os.fspath(path)
     if not os.path.exists(path):
         raise ConfigError(f"scene file: no such file {path!r}")

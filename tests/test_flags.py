@@ -192,6 +192,11 @@ TOP_BAD = {
                                           {"method": "lattice", "spacing": 0},
                                           {"method": "layered", "layers": [1, 2]}],
     "protocol": [{"kind": "pour"}, [1], [{"kind": "teleport"}], [{"max_sweeps": 10}]],
+    # a size scan's table (its own keys included: systems, layout, workers, max_move_fraction)
+    "scan": [{}, {"systems": []}, {"systems": [[0, 0.5]]}, {"systems": [[10]]}, {"systems": [[10, -0.5]]},
+             {"systems": [[10, 0.5]], "layout": "tiled"}, {"systems": [[10, 0.5]], "workers": 0},
+             {"systems": [[10, 0.5]], "max_move_fraction": 0.7}, {"systems": [[10, 0.5]], "warp": 1},
+             {"systems": [[10, 0.5]], "layout": "padded", "workers": 2}],
 }
 # Per protocol key: bad values (GENERIC is added to each).
 PROTOCOL_BAD = {

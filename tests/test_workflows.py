@@ -133,3 +133,46 @@ def test_scan_then_analyze_per_system_with_own_diameters(tmp_path, layout):
     assert [(n, round(float(d.max()), 6)) for n, d in frames] == [(12, 0.5), (12, 0.5), (20, 0.4), (20, 0.4)]
     table = (out / "size_scan.csv").read_text().splitlines()
     assert len(table) == 3 and table[1].startswith("12,0.5,")
+
+
+SCAN_FILE = """
+box = [2.0, 2.0, 4.0]
+seed = 4
+replicas = 2
+
+[scan]
+systems = [[12, 0.5], [20, 0.4]]
+layout = "padded"
+
+[[protocol]]
+kind = "pour"
+window = 50
+max_sweeps = 200
+"""
+
+
+def test_a_size_scan_is_a_file(tmp_path):
+    """``hsjax run scan.toml`` runs the scan the file describes: the same members, bit for bit, as
+    ``hsjax scan`` with the same settings; a key the scan would ignore is refused."""
+    scene = tmp_path / "scan.toml"
+    scene.write_text(SCAN_FILE)
+    code, _, err = _cli(["run", str(scene), "--out", str(tmp_path / "file"), *QUIET])
+    assert code == 0, err
+    code, _, err = _cli(["scan", "--systems", "12:0.5,20:0.4", *BOX, "--seed", "4", "--replicas", "2",
+                         "--window", "50", "--max-sweeps", "200", "--layout", "padded", *QUIET,
+                         "--out", str(tmp_path / "command")])
+    assert code == 0, err
+    from_file, from_command = (outputs.read_final(tmp_path / name / "final.npz") for name in ("file", "command"))
+    assert np.array_equal(from_file["positions"], from_command["positions"])
+    assert from_file["labels"] == from_command["labels"] == ["N = 12, d = 0.5"] * 2 + ["N = 20, d = 0.4"] * 2
+    assert _strict(tmp_path / "file" / "summary.json")["size_scan"] == \
+        _strict(tmp_path / "command" / "summary.json")["size_scan"]
+    for bad, message in ((SCAN_FILE.replace("seed = 4", "n = 30"), "n: not used by a size scan"),
+                         (SCAN_FILE.replace('layout = "padded"', 'layout = "padded"\nworkers = 2'),
+                          "scan.workers: sets the threads of the grouped layout"),
+                         (SCAN_FILE.replace("[12, 0.5]", "[12, -0.5]"), "scan.systems[0][1] (diameter)"),
+                         (SCAN_FILE.replace("[12, 0.5]", "[5000, 0.5]"), "scan.systems[0] (n = 5000")):
+        scene.write_text(bad)
+        code, _, err = _cli(["run", str(scene), "--out", str(tmp_path / "bad"), *QUIET])
+        assert code == 2 and message in err, err
+        assert not (tmp_path / "bad").exists()
