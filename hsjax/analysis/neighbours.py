@@ -436,7 +436,7 @@ def nearest_neighbour_cdf(
     if bin_width is None:
         ranks = np.arange(1, count + 1)
         return values, ranks, ranks / count
-    bin_width = check_positive(bin_width, "bin_width")
+    bin_width = check_positive(bin_width, "nearest_neighbour_cdf bin_width")
     if num_bins is None:
         num_bins = max(1, int(np.ceil((values[-1] - start) / bin_width)))
     # Integer multiples of the bin width (not an accumulated float sum; seed-spec 8.2 trap).

@@ -140,8 +140,10 @@ def _regions(packings: Packings, z_range, floor_margin, top_margin, column_width
             b = int(np.argmin(upper - lower))
             raise ValueError(
                 f"floor_margin/top_margin: the bed of member {b} (top {tops[b]:.4g}, "
-                f"{tops[b] / d:.3g} d) is too thin for margins of {floor_margin} d and "
-                f"{top_margin} d; pass smaller margins or z_range"
+                f"{tops[b] / d:.3g} d) is too thin for floor_margin = {floor_margin:g} d and "
+                f"top_margin = {top_margin:g} d (together they must stay below {tops[b] / d:.3g} d); "
+                f"lower them (hsjax analyze: --floor-margin, --top-margin; in Python: floor_margin=, "
+                f"top_margin=, or an explicit z_range=(z_lo, z_hi))"
             )
     return lower, upper, tops
 
@@ -343,7 +345,7 @@ def packing_fraction_profile(
         :class:`PackingProfile`.
     """
     packings = prepare_packings(positions, diameters, box, periodic, active, reference_diameter)
-    width = check_positive(bin_width, "bin_width") * packings.reference_diameter
+    width = check_positive(bin_width, "packing_fraction_profile bin_width") * packings.reference_diameter
     if z_max is None:
         if packings.periodic[2]:
             z_max = packings.box[2]

@@ -123,7 +123,7 @@ def radial_distribution(
         positions, diameters, box, periodic, active, reference_diameter, min_spheres=2
     )
     d = packings.reference_diameter
-    width = check_positive(bin_width, "bin_width") * d
+    width = check_positive(bin_width, "radial_distribution bin_width") * d
     r_max = check_positive(r_max, "r_max") * d
     r_min = float(r_min) * d
     if not 0 <= r_min < r_max:
@@ -263,7 +263,7 @@ def thesis_radial_distribution(
         positions, diameters, box, periodic, active, reference_diameter, min_spheres=2
     )
     d = packings.reference_diameter
-    width = check_positive(bin_width, "bin_width") * d
+    width = check_positive(bin_width, "thesis_radial_distribution bin_width") * d
     r_max = packings.box[0] if r_max is None else check_positive(r_max, "r_max") * d
     num_bins = int(np.floor(r_max / width + 1e-9))  # the thesis's kbmax = dmax / delbin
     if num_bins < 1:

@@ -22,6 +22,7 @@ import argparse
 import json
 import math
 import warnings
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -91,6 +92,9 @@ def load_run(run_dir) -> dict:
     path = run_dir / "final.npz"
     if not path.is_file():
         raise ValueError(f"run_dir: {str(run_dir)!r} has no final.npz")
+    # numpy takes a file that is not a zip for a pickle and calls it "pickled data".
+    if not zipfile.is_zipfile(path):
+        raise ValueError(f"run_dir: {str(path)!r} is not a valid .npz archive (not a zip file)")
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {key: data[key] for key in data.files}
@@ -198,6 +202,21 @@ def _check_options(options: dict) -> dict:
     if unknown:
         raise ValueError(f"options: unknown option(s) {unknown}; known: {sorted(DEFAULT_OPTIONS)}")
     merged = {**DEFAULT_OPTIONS, **options}
+    # Four analyses take a bin width; each message names its own option (and its flag, where
+    # hsjax analyze has one), not the analysis functions' shared keyword "bin_width".
+    for name, flag, high in (("rdf_bin_width", "--rdf-bin-width", None),
+                             ("profile_bin_width", "--profile-bin-width", None),
+                             ("thesis_rdf_bin_width", None, None),
+                             ("voronoi_bin_width", None, 1.0)):
+        label = name if flag is None else f"{name} ({flag})"
+        value = merged[name]
+        try:
+            width = float(value)
+        except (TypeError, ValueError):
+            width = math.nan
+        if not (math.isfinite(width) and width > 0) or (high is not None and width > high):
+            valid = "a positive number" + ("" if high is None else f" <= {high:g}")
+            raise ValueError(f"{label}: expected {valid} [units of d], got {value!r}")
     if merged["member_plots"] not in ("auto", "all", "none"):
         raise ValueError(
             f"member_plots: expected 'auto', 'all' or 'none', got {merged['member_plots']!r}"
