@@ -192,11 +192,13 @@ class Checkpointer:
     def restore(self, step: Optional[int] = None, namedtuples: Optional[dict] = None):
         """``(tree, meta)`` of ``step`` (default the latest).
 
+        When the latest checkpoint is unreadable or corrupt, the error says which older one
+        restores (each older step is verified, digests included, before it is suggested), or that
+        none does; nothing is ever restored in its place.
+
         Raises:
             CheckpointError: no checkpoint, or the step is unreadable or corrupt.
         """
-        import orbax.checkpoint as ocp
-
         steps = self.steps()
         where = f"checkpoint folder {self.directory!r}"
         if not steps:
@@ -205,18 +207,43 @@ class Checkpointer:
         step = steps[-1] if step is None else int(step)
         if step not in steps:
             raise CheckpointError(f"{where}: no checkpoint {step} (have {steps})")
-        hint = (f"; remove {os.path.join(self.directory, str(step))!r} to resume from checkpoint "
-                f"{steps[-2]}" if len(steps) > 1 and step == steps[-1] else "")
+        try:
+            arrays, meta = self._verified(step)
+        except CheckpointError as exc:
+            hint = self._older_usable_hint(steps, step) if step == steps[-1] and len(steps) > 1 else ""
+            raise CheckpointError(f"{where}: {exc}{hint}") from None
+        tree = unflatten(meta["structure"], arrays, namedtuples)
+        return tree, meta
+
+    def _older_usable_hint(self, steps: list, failed: int) -> str:
+        """What to remove to resume from the newest older step that restores, or that none does."""
+        older = [s for s in steps if s < failed]
+        for candidate in reversed(older):
+            try:
+                self._verified(candidate)
+            except CheckpointError:
+                continue
+            newer = [os.path.join(self.directory, str(s)) for s in steps if s > candidate]
+            return (f"; remove {newer[0]!r} to resume from checkpoint {candidate} (verified)" if len(newer) == 1
+                    else f"; remove {newer} to resume from checkpoint {candidate} (verified)")
+        return (f"; no older checkpoint is usable either (checked {older}, each unreadable or corrupt): "
+                "start the run again without --resume")
+
+    def _verified(self, step: int):
+        """``(arrays, meta)`` of ``step`` with every digest checked; CheckpointError (naming the step,
+        not the folder) when it is unreadable or corrupt."""
+        import orbax.checkpoint as ocp
+
         try:
             mgr = self._mgr(create=False)
             meta = mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
         except Exception as exc:  # orbax / tensorstore raise many types
-            raise CheckpointError(f"{where}: checkpoint {step} is unreadable or corrupt "
-                                  f"(its metadata: {type(exc).__name__}: {exc}){hint}") from None
+            raise CheckpointError(f"checkpoint {step} is unreadable or corrupt "
+                                  f"(its metadata: {type(exc).__name__}: {exc})") from None
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-            raise CheckpointError(f"{where}: checkpoint {step} is not an hsjax checkpoint "
+            raise CheckpointError(f"checkpoint {step} is not an hsjax checkpoint "
                                   f"(format {meta.get('format') if isinstance(meta, dict) else None!r}, "
-                                  f"expected {FORMAT!r}){hint}")
+                                  f"expected {FORMAT!r})")
         digests = meta.get("digests", {})
         arrays = {}
         if digests:
@@ -224,17 +251,18 @@ class Checkpointer:
                 restored = mgr.restore(step, args=ocp.args.Composite(arrays=ocp.args.StandardRestore()))
                 arrays = {k: np.asarray(v) for k, v in restored["arrays"].items()}
             except Exception as exc:
-                raise CheckpointError(f"{where}: checkpoint {step} is unreadable or corrupt "
-                                      f"(its arrays: {type(exc).__name__}: {exc}){hint}") from None
+                raise CheckpointError(f"checkpoint {step} is unreadable or corrupt "
+                                      f"(its arrays: {type(exc).__name__}: {exc})") from None
         missing = sorted(set(digests) - set(arrays))
         if missing:
-            raise CheckpointError(f"{where}: checkpoint {step} is corrupt: arrays {missing} are missing{hint}")
+            raise CheckpointError(f"checkpoint {step} is corrupt: arrays {missing} are missing")
         bad = sorted(k for k, d in digests.items() if _digest(arrays[k]) != d)
         if bad:
-            raise CheckpointError(f"{where}: checkpoint {step} is corrupt: the contents of {bad} do not "
-                                  f"match their SHA-256 digests{hint}")
-        tree = unflatten(meta["structure"], arrays, namedtuples)
-        return tree, meta
+            raise CheckpointError(f"checkpoint {step} is corrupt: the contents of {bad} do not "
+                                  f"match their SHA-256 digests")
+        if "structure" not in meta:
+            raise CheckpointError(f"checkpoint {step} is corrupt: its metadata has no 'structure'")
+        return arrays, meta
 
     def close(self):
         if self._manager is not None:
