@@ -52,6 +52,7 @@ import numpy as np
 from . import neighbours as nbr_lib
 from . import rng as rng_lib
 from . import space
+from .scene import check_allocation
 from .state import (
     ERROR_CELL_OVERFLOW,
     ERROR_MAX_MOVE,
@@ -437,7 +438,15 @@ def checkerboard_capacity(scene, positions) -> int:
         worst = max(worst, int(np.bincount(flat).max()))
     d_min = float(np.min(np.asarray(scene.diameters)))
     dense = 0.74 * float(np.prod(side)) / (math.pi / 6.0 * d_min**3)
-    return int(min(scene.num_spheres, math.ceil(max(1.5 * worst, dense)) + 1))
+    capacity = int(min(scene.num_spheres, math.ceil(max(1.5 * worst, dense)) + 1))
+    # Every member holds a (cells + 1, capacity) int32 table and the sweep scans 8 x capacity
+    # colour steps over a (cells / 8) row of cells: refuse what cannot fit before compiling.
+    cells = math.prod(grid) + 1
+    check_allocation("cell_grid", 4.0 * len(pos) * cells * capacity * 2,
+                     f"the checkerboard has {cells - 1} cells ({grid[0]} x {grid[1]} x {grid[2]}) of "
+                     f"{capacity} slots for {len(pos)} member(s); use strategy 'sequential', fewer "
+                     f"members, or a larger diameter")
+    return capacity
 
 
 def _colour_tables(grid):

@@ -43,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import space
+from .scene import check_allocation, limit_cell_counts
 from .state import ERROR_CELL_OVERFLOW, ERROR_NEIGHBOUR_OVERFLOW
 
 __all__ = [
@@ -133,14 +134,20 @@ def _cutoff_max(scene) -> float:
 
 
 def _grid_for(scene) -> Tuple[Tuple[int, int, int], Tuple[float, float, float]]:
+    """Cells per axis and their sides [length]: sides >= the largest cutoff, at most
+    :func:`hsjax.scene.limit_cell_counts` cells (a tiny diameter in a large box gets coarser
+    cells, which list the same neighbours, instead of (L / d)^3 of them)."""
     rc = _cutoff_max(scene) * (1.0 + 1e-6)
     box = np.asarray(scene.box, dtype=np.float64)
-    grid, side = [], []
+    lengths = []
     for axis in range(3):
         length = box[axis]
         if axis == 2 and not scene.periodic[2]:
             length = max(scene.insertion_height, rc)
-        count = int(math.floor(length / rc))
+        lengths.append(length)
+    counts = limit_cell_counts([math.floor(length / rc) for length in lengths], scene.num_spheres)
+    grid, side = [], []
+    for axis, (length, count) in enumerate(zip(lengths, counts)):
         # Fewer than 3 cells on a periodic axis would list a neighbour cell twice; use one bin.
         if count < 3:
             count = 1
@@ -191,17 +198,24 @@ def allocate(scene, positions, active=None, *, margin: float = 1.3, minimum_dens
     diam_all = np.broadcast_to(np.asarray(scene.diameters if diameters is None else diameters,
                                           dtype=np.float64), pos.shape[:2])
     diam = diam_all[act] if act.any() else diam_all.ravel()
-    counts_max, cell_max, expected = 1, 1, 0.0
-    for b in range(pos.shape[0]):
-        skin = member_skin_numpy(scene, diam_all[b], act[b])
-        counts, cell_counts = _host_counts(pos[b], act[b], diam_all[b], np.asarray(scene.box, np.float64),
-                                           scene.periodic, skin, grid, side)
-        counts_max = max(counts_max, int(counts.max(initial=0)))
-        cell_max = max(cell_max, int(cell_counts.max(initial=0)))
+    skins = [member_skin_numpy(scene, diam_all[b], act[b]) for b in range(pos.shape[0])]
+    expected = 0.0
+    for b, skin in enumerate(skins):
         d_b = diam_all[b][act[b]] if act[b].any() else diam_all[b]
         d_mean = float(np.mean(d_b))
         rc = d_mean + skin
         expected = max(expected, minimum_density * 6.0 / math.pi / d_mean**3 * (4.0 / 3.0) * math.pi * rc**3)
+    # The lists cannot be smaller than the expected count: refuse an impossible skin before the
+    # host count below lists every pair (it is as large as the lists themselves).
+    least = min(int(math.ceil(expected * 1.1)) + 2, max(n - 1, 1))
+    _check_memory(scene, NeighbourSpec(capacity=least, grid=grid, cell_capacity=0, cell_side=side),
+                  batch=pos.shape[0], brute_force_scratch=False)
+    counts_max, cell_max = 1, 1
+    for b, skin in enumerate(skins):
+        counts, cell_counts = _host_counts(pos[b], act[b], diam_all[b], np.asarray(scene.box, np.float64),
+                                           scene.periodic, skin, grid, side)
+        counts_max = max(counts_max, int(counts.max(initial=0)))
+        cell_max = max(cell_max, int(cell_counts.max(initial=0)))
     capacity = int(math.ceil(max(counts_max * margin, expected * 1.1))) + 2
     capacity = min(capacity, max(n - 1, 1))
     cell_volume = side[0] * side[1] * side[2]
@@ -213,8 +227,37 @@ def allocate(scene, positions, active=None, *, margin: float = 1.3, minimum_dens
         # padded size scan's grid is sized by its largest member's cutoff): the O(N^2) build
         # tests fewer pairs and skips the cell table.
         cell_capacity = 0  # brute force
-    return NeighbourSpec(capacity=max(capacity, 1), grid=grid, cell_capacity=cell_capacity,
-                         cell_side=side)
+    spec = NeighbourSpec(capacity=max(capacity, 1), grid=grid, cell_capacity=cell_capacity, cell_side=side)
+    _check_memory(scene, spec, batch=pos.shape[0])
+    return spec
+
+
+# Scratch bytes per candidate a build row tests: its int32 id, float distance, mask and running count.
+_BUILD_BYTES_PER_CANDIDATE = 16
+
+
+def _check_memory(scene, spec: NeighbourSpec, batch: int, brute_force_scratch: bool = True) -> None:
+    """Refuse (before anything is compiled) a spec whose arrays cannot fit in this machine's memory.
+
+    Estimated from the shapes: the (B, N, K) int32 lists, the (B, cells + 1, cell capacity) int32
+    cell table, and the scratch of one block of build rows (1024 rows of 27 cells x cell capacity
+    candidates; 512 rows of N for the brute-force build, unless ``brute_force_scratch`` is False).
+    """
+    n = scene.num_spheres
+    lists = 4.0 * batch * n * spec.capacity
+    if spec.cell_capacity == 0:
+        scratch = _BUILD_BYTES_PER_CANDIDATE * batch * min(n, 512) * n if brute_force_scratch else 0.0
+    else:
+        stencil = math.prod(3 if g >= 3 else 1 for g in spec.grid)
+        scratch = _BUILD_BYTES_PER_CANDIDATE * batch * min(n, 1024) * stencil * spec.cell_capacity
+        cells = math.prod(spec.grid) + 1
+        check_allocation("cell_grid", 4.0 * batch * cells * spec.cell_capacity + scratch,
+                         f"the neighbour cell table has {cells} cells of {spec.cell_capacity} slots for "
+                         f"{batch} member(s); use fewer members or spheres")
+    check_allocation("neighbour capacity", lists + scratch,
+                     f"K = {spec.capacity} neighbours for each of {n} spheres in {batch} member(s); lower "
+                     f"neighbour_skin (now {scene.neighbour_skin:g}), use fewer members or spheres, or "
+                     f"neighbour_list = 'all_pairs'")
 
 
 def grow(spec: NeighbourSpec, error: int, n: int, factor: float = 1.5) -> NeighbourSpec:

@@ -32,13 +32,15 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
+import os
 from typing import Optional, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Scene", "SceneError", "STRATEGIES", "DTYPES", "thesis_scene"]
+__all__ = ["Scene", "SceneError", "STRATEGIES", "DTYPES", "thesis_scene", "physical_memory_bytes",
+           "check_allocation", "limit_cell_counts", "MAX_CELLS_PER_SPHERE", "MIN_CELL_LIMIT"]
 
 STRATEGIES = ("sequential", "checkerboard")
 NEIGHBOUR_LISTS = ("auto", "verlet", "all_pairs")
@@ -48,8 +50,65 @@ SQRT3 = math.sqrt(3.0)
 MAX_PACKING_FRACTION = math.pi / (3.0 * math.sqrt(2.0))
 
 
+# Cell grids (insertion, neighbour list, checkerboard) hold at most max(MIN_CELL_LIMIT,
+# MAX_CELLS_PER_SPHERE * N) cells: past that almost every cell is empty, and a tiny diameter in a
+# large box would otherwise ask for (L / d)^3 cells (17 PiB for d = 1e-5 in a 2 x 2 x 4 box).
+# Cells larger than the cutoff are still correct, only coarser.
+MAX_CELLS_PER_SPHERE = 64
+MIN_CELL_LIMIT = 2**18
+# float32 trial moves must span at least this many representable steps of the largest coordinate.
+MIN_MOVE_RESOLUTION_STEPS = 16
+
+
 class SceneError(ValueError):
     """Invalid scene parameter; the message names the field and the valid range."""
+
+
+def physical_memory_bytes() -> int | None:
+    """This machine's physical memory [bytes], or None where the OS does not say."""
+    try:
+        pages, page_size = os.sysconf("SC_PHYS_PAGES"), os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, ValueError, OSError):
+        return None
+    if pages <= 0 or page_size <= 0:
+        return None
+    return int(pages) * int(page_size)
+
+
+def _gib(nbytes: float) -> str:
+    return f"{nbytes / 2**30:.3g} GiB"
+
+
+def check_allocation(field: str, nbytes: float, advice: str) -> None:
+    """Raise :class:`SceneError` naming ``field`` when ``nbytes`` exceed the machine's memory.
+
+    Called with the size estimated from the shapes *before* an array is allocated, so an
+    impossible request is one clear line instead of a MemoryError (or the OS killing the run).
+
+    Args:
+        field: the parameter or structure the user can change (e.g. ``"neighbour capacity"``).
+        nbytes: the estimated size [bytes].
+        advice: what to change, appended to the message.
+    """
+    memory = physical_memory_bytes()
+    if memory is not None and nbytes > memory:
+        _fail(field, f"needs about {_gib(nbytes)}, more than this machine's {_gib(memory)} of memory; "
+              f"{advice}")
+
+
+def limit_cell_counts(counts, num_spheres: int):
+    """Cells per axis with their product cut to ``max(MIN_CELL_LIMIT, MAX_CELLS_PER_SPHERE N)``.
+
+    The largest count is halved until the grid fits, so cells only grow (never below the side the
+    caller asked for): a cell list stays exact, it just offers more candidates per cell. Grids
+    already within the limit come back unchanged (existing scenes keep their grids).
+    """
+    counts = [max(1, int(c)) for c in counts]
+    limit = max(MIN_CELL_LIMIT, MAX_CELLS_PER_SPHERE * int(num_spheres))
+    while math.prod(counts) > limit:
+        axis = counts.index(max(counts))
+        counts[axis] = max(1, counts[axis] // 2)
+    return counts
 
 
 def _fail(field: str, message: str):
@@ -174,6 +233,8 @@ class Scene:
         n = int(n)
         if n < 1:
             _fail("n", f"must be >= 1, got {n}")
+        # Diameters and masses are built in float64 on the host, then copied to the device.
+        check_allocation("n", 32.0 * n, f"{n} spheres cannot be described on this machine; use fewer")
 
         box = _vector3("box", box)
 
@@ -253,6 +314,17 @@ class Scene:
         if delta > 0.5 * d_min:
             _fail("max_move", f"must be in (0, {0.5 * d_min:g}] (half the smallest diameter), got {delta:g}")
 
+        if dtype == "float32":
+            # A float32 coordinate near L is stored to spacing(L); a trial move spanning only a few
+            # such steps is rounded to a handful of values (or to nothing), silently changing
+            # the dynamics. Refuse it before anything is built.
+            extent = max(max(box), ceiling_h if has_ceiling else 0.0)
+            resolution = float(np.spacing(np.float32(extent)))
+            if delta < MIN_MOVE_RESOLUTION_STEPS * resolution:
+                _fail("max_move", f"{delta:g} is under {MIN_MOVE_RESOLUTION_STEPS} float32 steps of the "
+                      f"coordinates (a coordinate near {extent:g} is stored to {resolution:.3g}), so trial "
+                      f"moves would be rounded away; use dtype float64, a larger diameter/max_move, or a "
+                      f"smaller box")
         for axis, name in enumerate("xyz"):
             if box[axis] < d_max:
                 _fail("box", f"L{name} = {box[axis]:g} is narrower than the largest sphere (d = {d_max:g})")
@@ -289,7 +361,7 @@ class Scene:
             _fail("neighbour_list", f"must be one of {NEIGHBOUR_LISTS}, got {neighbour_list!r}")
         if neighbour_list == "all_pairs" and strategy != "sequential":
             _fail("neighbour_list", f"'all_pairs' exists for strategy 'sequential' only, got strategy {strategy!r}")
-        cell_grid = _cell_grid(box, periodic, d_max, has_ceiling, ceiling_h)
+        cell_grid = _cell_grid(box, periodic, d_max, has_ceiling, ceiling_h, n)
 
         insertion_height = min(box[2], ceiling_h) if has_ceiling else box[2]
         box_volume = box[0] * box[1] * insertion_height
@@ -417,19 +489,22 @@ jax.tree_util.register_dataclass(
 )
 
 
-def _cell_grid(box, periodic, d_max, has_ceiling, ceiling_h):
+def _cell_grid(box, periodic, d_max, has_ceiling, ceiling_h, num_spheres):
     """Checkerboard cells per axis: side >= d_max (with a margin), an even count on periodic axes.
 
     Same-colour active cells are then at least one full cell (>= d_max) apart, so spheres that stay
     inside their active cells cannot touch each other. On a non-periodic axis the end cells are
     open-ended (everything below the first boundary or above the last belongs to the end cell).
+    At most :func:`limit_cell_counts` cells (larger cells keep that guarantee).
     """
-    grid = []
+    counts = []
     for axis in range(3):
         length = box[axis]
         if axis == 2 and not periodic[2]:
             length = min(box[2], ceiling_h) if has_ceiling else box[2]
-        count = max(1, int(math.floor(length / (d_max * (1.0 + 1e-6)))))
+        counts.append(max(1, int(math.floor(length / (d_max * (1.0 + 1e-6))))))
+    grid = []
+    for axis, count in enumerate(limit_cell_counts(counts, num_spheres)):
         if periodic[axis]:
             count -= count % 2
             count = max(count, 2)
