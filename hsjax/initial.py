@@ -16,12 +16,14 @@ from __future__ import annotations
 
 import math
 import os
+import zipfile
 from typing import Optional, Sequence, Tuple
 
 import numpy as np
 
 from . import rng as rng_lib
 from . import space
+from .scene import check_allocation, limit_cell_counts
 
 __all__ = [
     "InsertionError",
@@ -87,7 +89,10 @@ class _Grid:
         self.periodic = scene.periodic
         height = scene.insertion_height
         extent = np.array([self.box[0], self.box[1], height if not scene.periodic[2] else self.box[2]])
-        self.count = np.maximum(1, np.floor(extent / d_max)).astype(np.int64)
+        # At most limit_cell_counts cells: a tiny diameter in a large box gets coarser cells (the
+        # same overlaps found, more candidates per cell) instead of an (L / d)^3 table.
+        counts = np.maximum(1, np.floor(extent / d_max)).astype(np.int64)
+        self.count = np.asarray(limit_cell_counts(counts, scene.num_spheres), dtype=np.int64)
         for axis in range(3):
             if self.periodic[axis] and self.count[axis] < 3:
                 self.count[axis] = 1
@@ -104,6 +109,46 @@ class _Grid:
 
     def flat(self, c):
         return (c[:, 0] * self.count[1] + c[:, 1]) * self.count[2] + c[:, 2]
+
+
+# Random sequential addition of equal spheres jams at a packing fraction of 0.3841 (Torquato, Uche
+# and Stillinger, Phys. Rev. E 74, 061308, 2006): no amount of attempts inserts more.
+RSA_JAMMING_FRACTION = 0.3841
+# Host scratch for one block of candidates tested against the placed spheres [bytes].
+_INSERTION_BLOCK_BYTES = 256 * 2**20
+
+
+def _height_bound(scene) -> tuple[str, str]:
+    """(what limits the insertion height, what to change to raise it), in the scene's key names."""
+    box_h = float(scene.box[2])
+    if scene.has_ceiling and not scene.periodic[2]:
+        ceiling = float(scene.ceiling_height)
+        if ceiling < box_h:
+            return (f"the ceiling at {ceiling:g} (below box[2] = {box_h:g})",
+                    "raise ceiling (a larger box[2] does not help)")
+        if ceiling == box_h:
+            return (f"box[2] = ceiling = {box_h:g}", "raise both box[2] and ceiling")
+    return f"box[2] = {box_h:g}", f"enlarge box[2] (now {box_h:g})"
+
+
+def _diameter_text(diam) -> str:
+    return f"d = {diam[0]:g}" if np.all(diam == diam[0]) else f"d = {diam.min():g} to {diam.max():g}"
+
+
+def _insertion_limit(scene, diam, z_low) -> tuple[int, str]:
+    """(about the most spheres random insertion can place, the region) for spheres ``diam``.
+
+    The region is the floor area times the insertion height (above ``z_low`` when given); the
+    bound is :data:`RSA_JAMMING_FRACTION` of its volume over the mean sphere volume.
+    """
+    box = np.asarray(scene.box, dtype=np.float64)
+    top = scene.insertion_height
+    bottom = 0.0 if z_low is None or scene.periodic[2] else float(z_low)
+    volume = box[0] * box[1] * max(top - bottom, 0.0)
+    mean_volume = float(np.mean(np.pi / 6.0 * diam**3)) if diam.size else 1.0
+    fit = math.floor(RSA_JAMMING_FRACTION * volume / mean_volume)
+    region = f"{box[0]:g} x {box[1]:g} x {top - bottom:g}" + (f" above z = {bottom:g}" if bottom else "")
+    return fit, region
 
 
 def random_insertion(
@@ -129,7 +174,8 @@ def random_insertion(
         (N, 3) float64 positions.
 
     Raises:
-        InsertionError: when the budget runs out, with the number of spheres that fitted.
+        InsertionError: when the budget runs out, with the number of spheres that fitted and about
+            how many can fit.
     """
     n = scene.num_spheres
     diam = np.asarray(scene.diameters, dtype=np.float64)
@@ -137,7 +183,17 @@ def random_insertion(
     gen = rng_lib.numpy_generator(rng_lib.as_key(key))
     lo, hi = _insertion_bounds(scene, diam, z_low)
     if np.any(hi < lo):
-        raise InsertionError(f"init: the insertion region is thinner than a sphere (z_low = {z_low})")
+        bound, change = _height_bound(scene)
+        floor = "" if z_low is None else f" above z_low = {z_low:g}"
+        raise InsertionError(f"init: the insertion region{floor} is thinner than a sphere ({_diameter_text(diam)}); "
+                             f"its height is set by {bound}: {change}")
+    budget = max(200 * n, 100_000) if max_attempts is None else int(max_attempts)
+    batch = max(512, n // 8) if batch is None else int(batch)
+    if batch < 1:
+        raise InsertionError(f"batch: expected an integer >= 1, got {batch}")
+    # Candidate coordinates, their cells and distances to each other: a few (batch, 3) and
+    # (block, batch) float64 arrays per round; the pairwise test below is done in blocks.
+    check_allocation("batch", 200.0 * batch, f"{batch} candidates per insertion round; pass a smaller batch")
     grid = _Grid(scene, d_max)
     box = grid.box
     positions = np.zeros((n, 3))
@@ -146,17 +202,28 @@ def random_insertion(
         fixed = np.asarray(fixed, dtype=np.float64)
         positions[: len(fixed)] = fixed
         placed[: len(fixed)] = True
-    budget = max(200 * n, 100_000) if max_attempts is None else int(max_attempts)
-    batch = max(512, n // 8) if batch is None else int(batch)
+    num_fixed = 0 if fixed is None else len(fixed)
     attempts = 0
     offsets = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)])
     while not placed.all():
         if attempts >= budget:
+            todo = diam[num_fixed:]
+            fit, region = _insertion_limit(scene, todo, z_low)
+            bound, change = _height_bound(scene)
+            requested = n - num_fixed
+            there = "" if num_fixed == 0 else f" (above the {num_fixed} fixed spheres; {requested} requested there)"
+            if requested > fit:
+                where = "" if num_fixed == 0 else " there"
+                advice = f"Use at most about {fit} spheres{where}, {change}, or use init method 'lattice'."
+            else:
+                advice = (f"{requested} is near that limit, where insertion slows down: raise "
+                          f"init.max_attempts, {change}, or use init method 'lattice'.")
             raise InsertionError(
                 f"init: random insertion placed {int(placed.sum())} of {n} spheres in {attempts} "
-                f"attempts (max_attempts = {budget}); the region holds no more at random sequential "
-                f"addition (about 0.38 packing fraction at best). Enlarge box[2] (the insertion "
-                f"height), use fewer spheres, or use init method 'lattice'."
+                f"attempts (init.max_attempts = {budget}). Random sequential addition fills at most "
+                f"about {RSA_JAMMING_FRACTION:.2f} of the volume: about {fit} spheres of "
+                f"{_diameter_text(todo)} fit in the insertion region {region}{there}, whose height is "
+                f"set by {bound}. {advice}"
             )
         unplaced = np.nonzero(~placed)[0][:batch]
         # Several candidates per remaining sphere late in the insertion, so every round proposes
@@ -176,49 +243,76 @@ def random_insertion(
             num_cells = int(np.prod(grid.count))
             starts = np.searchsorted(sorted_cells, np.arange(num_cells + 1))
             cap = int(np.max(starts[1:] - starts[:-1]))
-            cc = grid.coords(cand)
-            neigh = cc[:, None, :] + offsets[None]
-            inside = np.ones(neigh.shape[:2], dtype=bool)
-            for axis in range(3):
-                if grid.periodic[axis]:
-                    neigh[..., axis] %= grid.count[axis]
-                else:
-                    inside &= (neigh[..., axis] >= 0) & (neigh[..., axis] < grid.count[axis])
-                    neigh[..., axis] = np.clip(neigh[..., axis], 0, grid.count[axis] - 1)
-            cell_ids = grid.flat(neigh.reshape(-1, 3)).reshape(neigh.shape[:2])
-            cell_ids = np.where(inside, cell_ids, -1)
-            # Deduplicate cells per candidate (small grids repeat cells).
-            cell_ids = np.sort(cell_ids, axis=1)
-            dup = np.zeros_like(cell_ids, dtype=bool)
-            dup[:, 1:] = cell_ids[:, 1:] == cell_ids[:, :-1]
-            cell_ids = np.where(dup, -1, cell_ids)
-            slot = np.arange(cap)
-            start = np.where(cell_ids >= 0, starts[np.maximum(cell_ids, 0)], 0)
-            count = np.where(cell_ids >= 0, starts[np.maximum(cell_ids, 0) + 1] - start, 0)
-            member = start[..., None] + slot  # (m, 27, cap)
-            valid = slot < count[..., None]
-            member = np.where(valid, member, 0)
-            j = idx_placed[order[np.minimum(member, len(order) - 1)]]
-            dr = space.minimum_image_numpy(cand[:, None, None, :] - positions[j], box, grid.periodic)
-            r2 = np.sum(dr * dr, axis=-1)
-            contact = 0.5 * (cand_d[:, None, None] + diam[j])
-            ok = ~np.any(valid & (r2 < contact * contact), axis=(1, 2))
+            # (block, 27, cap) slots of about 80 bytes each (index, gathered position, distance):
+            # blocks of candidates keep that bounded; each candidate's answer is its own.
+            block = max(1, int(_INSERTION_BLOCK_BYTES // (80 * 27 * cap)))
+            for first in range(0, len(todo), block):
+                rows = slice(first, first + block)
+                ok[rows] = _clear_of_placed(grid, offsets, starts, order, idx_placed, positions, diam,
+                                            cand[rows], cand_d[rows], cap)
         # --- among this round's survivors: keep a candidate only if it clashes with no earlier
         # survivor (a conservative, vectorised form of sequential acceptance: still random
         # sequential addition, with candidates that clash with an earlier proposal discarded).
         surv = np.nonzero(ok)[0]
         if surv.size > 1:
-            dr = space.minimum_image_numpy(cand[surv, None, :] - cand[None, surv, :], box, grid.periodic)
-            r2 = np.sum(dr * dr, axis=-1)
-            contact = 0.5 * (cand_d[surv, None] + cand_d[None, surv])
-            clash = np.triu(r2 < contact * contact, k=1)
-            surv = surv[~clash.any(axis=0)]
+            surv = surv[_first_clear(cand[surv], cand_d[surv], box, grid.periodic)]
         # One candidate per sphere: the first surviving one.
         _, first = np.unique(todo[surv], return_index=True)
         surv = surv[first]
         positions[todo[surv]] = cand[surv]
         placed[todo[surv]] = True
     return space.wrap_numpy(positions, box, scene.periodic)
+
+
+def _clear_of_placed(grid, offsets, starts, order, idx_placed, positions, diam, cand, cand_d, cap):
+    """(m,) True for candidates that overlap no placed sphere in their 27 neighbouring cells."""
+    cc = grid.coords(cand)
+    neigh = cc[:, None, :] + offsets[None]
+    inside = np.ones(neigh.shape[:2], dtype=bool)
+    for axis in range(3):
+        if grid.periodic[axis]:
+            neigh[..., axis] %= grid.count[axis]
+        else:
+            inside &= (neigh[..., axis] >= 0) & (neigh[..., axis] < grid.count[axis])
+            neigh[..., axis] = np.clip(neigh[..., axis], 0, grid.count[axis] - 1)
+    cell_ids = grid.flat(neigh.reshape(-1, 3)).reshape(neigh.shape[:2])
+    cell_ids = np.where(inside, cell_ids, -1)
+    # Deduplicate cells per candidate (small grids repeat cells).
+    cell_ids = np.sort(cell_ids, axis=1)
+    dup = np.zeros_like(cell_ids, dtype=bool)
+    dup[:, 1:] = cell_ids[:, 1:] == cell_ids[:, :-1]
+    cell_ids = np.where(dup, -1, cell_ids)
+    slot = np.arange(cap)
+    start = np.where(cell_ids >= 0, starts[np.maximum(cell_ids, 0)], 0)
+    count = np.where(cell_ids >= 0, starts[np.maximum(cell_ids, 0) + 1] - start, 0)
+    member = start[..., None] + slot  # (m, 27, cap)
+    valid = slot < count[..., None]
+    member = np.where(valid, member, 0)
+    j = idx_placed[order[np.minimum(member, len(order) - 1)]]
+    dr = space.minimum_image_numpy(cand[:, None, None, :] - positions[j], grid.box, grid.periodic)
+    r2 = np.sum(dr * dr, axis=-1)
+    contact = 0.5 * (cand_d[:, None, None] + diam[j])
+    return ~np.any(valid & (r2 < contact * contact), axis=(1, 2))
+
+
+def _first_clear(cand, cand_d, box, periodic):
+    """(s,) True for each candidate that clashes with no earlier one (in index order).
+
+    Column blocks of the (s, s) pair test: candidate j needs only rows i < j, so memory stays at
+    about ``s x block`` entries however many candidates a round proposes.
+    """
+    s = len(cand)
+    block = max(1, int(_INSERTION_BLOCK_BYTES // (48 * s)))
+    keep = np.ones(s, dtype=bool)
+    for first in range(0, s, block):
+        cols = np.arange(first, min(s, first + block))
+        rows = slice(0, cols[-1] + 1)
+        dr = space.minimum_image_numpy(cand[rows, None, :] - cand[None, cols, :], box, periodic)
+        r2 = np.sum(dr * dr, axis=-1)
+        contact = 0.5 * (cand_d[rows, None] + cand_d[None, cols])
+        earlier = np.arange(cols[-1] + 1)[:, None] < cols[None, :]
+        keep[cols] = ~np.any(earlier & (r2 < contact * contact), axis=0)
+    return keep
 
 
 def lattice(scene, *, spacing: Optional[float] = None) -> np.ndarray:
@@ -261,8 +355,10 @@ def lattice(scene, *, spacing: Optional[float] = None) -> np.ndarray:
         z_sites = 0.5 * d_max + a * np.arange(layers)
         if z_sites[-1] + 0.5 * d_max > height + 1e-12:
             fit = (int(math.floor((height - d_max) / a)) + 1) * per_layer
+            bound, change = _height_bound(scene)
             raise InsertionError(f"init: {n} spheres need {layers} lattice layers of spacing {a:g}; "
-                                 f"only {fit} fit below the insertion height {height:g}")
+                                 f"only {fit} fit below the insertion height {height:g}, set by {bound}: "
+                                 f"use at most {fit} spheres or {change}")
     zz, xx, yy = np.meshgrid(z_sites, sites_axis[0], sites_axis[1], indexing="ij")
     sites = np.stack([xx.ravel(), yy.ravel(), zz.ravel()], axis=1)
     return sites[:n].copy()
@@ -331,9 +427,19 @@ def load_positions(path) -> Tuple[np.ndarray, Optional[np.ndarray]]:
         raise InsertionError(f"init.file: no such file {path!r}")
     ext = os.path.splitext(path)[1].lower()
     diam = None
+    # numpy reads a file that is neither a zip nor an .npy header as a pickle, and refuses it as
+    # "pickled data": name what is actually wrong with the file instead.
+    if os.path.isdir(path):
+        raise InsertionError(f"init.file: {path!r} is a folder, not a positions file")
+    if ext == ".npz" and not zipfile.is_zipfile(path):
+        raise InsertionError(f"init.file: {path!r} (the [init] path, or shake --from) is not a valid .npz "
+                             "archive (not a zip file); save it with numpy.savez")
+    if ext == ".npy" and not _has_npy_header(path):
+        raise InsertionError(f"init.file: {path!r} (the [init] path, or shake --from) is not a valid .npy "
+                             "file (no NumPy header); save it with numpy.save")
     try:
         if ext == ".npz":
-            with np.load(path) as data:
+            with np.load(path, allow_pickle=False) as data:
                 if "positions" not in data:
                     raise InsertionError(f"init.file: {path!r} has no array 'positions'")
                 pos = np.asarray(data["positions"], dtype=np.float64)
@@ -342,7 +448,7 @@ def load_positions(path) -> Tuple[np.ndarray, Optional[np.ndarray]]:
                 if "diameters" in data:
                     diam = np.asarray(data["diameters"], dtype=np.float64)
         elif ext == ".npy":
-            pos = np.load(path).astype(np.float64)
+            pos = np.load(path, allow_pickle=False).astype(np.float64)
         elif ext in (".xyz", ".extxyz"):
             with open(path) as handle:
                 lines = handle.read().splitlines()
@@ -369,6 +475,15 @@ def load_positions(path) -> Tuple[np.ndarray, Optional[np.ndarray]]:
     if pos.ndim != 2 or pos.shape[1] != 3:
         raise InsertionError(f"init.file: expected (N, 3) positions in {path!r}, got shape {pos.shape}")
     return pos, diam
+
+
+def _has_npy_header(path) -> bool:
+    """True when the file starts with the NumPy ``.npy`` magic string."""
+    try:
+        with open(path, "rb") as handle:
+            return handle.read(6) == b"\x93NUMPY"
+    except OSError:
+        return False
 
 
 def check_configuration(scene, positions, *, tolerance: float = 0.0) -> dict:
