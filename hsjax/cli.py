@@ -559,6 +559,11 @@ def main(argv=None) -> int:
     except (SceneError, ConfigError, InsertionError, OutputError, ValueError) as exc:
         print(f"hsjax: error: {exc}", file=sys.stderr)
         return 2
+    except MemoryError:
+        # an allocation no guard estimated ahead of time: one line, not a traceback
+        print("hsjax: error: out of memory: the scene or ensemble needs more memory than this machine has; "
+              "use fewer spheres or replicas, or a larger diameter (fewer cells)", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         out = getattr(args, "resume", None) or getattr(args, "out", None)
         hint = ""

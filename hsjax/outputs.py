@@ -100,6 +100,32 @@ def _chmod_tree(path, mode, dmode):
         os.chmod(path, mode)
 
 
+def _remove_stale_staging(path) -> None:
+    """Remove the staging folders of runs killed hard (their process is gone): they hold no
+    complete output and nothing resumes from them."""
+    if not os.path.isdir(path):
+        return
+    for name in os.listdir(path):
+        if not name.startswith(STAGING_PREFIX):
+            continue
+        try:
+            pid = int(name[len(STAGING_PREFIX):])
+        except ValueError:
+            continue
+        if pid == os.getpid() or not _alive(pid):
+            shutil.rmtree(os.path.join(path, name), ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
 class RunFolder:
     """One run's output folder (see the module notes).
 
@@ -146,6 +172,7 @@ class RunFolder:
             return self
         if os.path.lexists(self.path) and not os.path.isdir(self.path):
             raise OutputError(f"{self.option}: cannot write to {self.path!r} (it exists and is not a folder)")
+        _remove_stale_staging(self.path)
         held = run_entries(self.path)
         if held and not self.resuming:
             if not self.overwrite:
@@ -296,7 +323,7 @@ def _read_arrays(path: str) -> dict:
                     if key in _REQUIRED or key in ("diameters", "member_diameters"):
                         raise
     except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as error:
-        reason = "not a valid .npz (zip) archive" if isinstance(error, zipfile.BadZipFile) or "pickle" in str(
+        reason = "not a valid .npz archive (not a zip file)" if isinstance(error, zipfile.BadZipFile) or "pickle" in str(
             error) else str(error)
         raise ValueError(f"run_dir: cannot read {path!r} ({reason})") from None
     return arrays

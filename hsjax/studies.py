@@ -58,6 +58,7 @@ import math
 import os
 import threading
 import time
+import zipfile
 from typing import Optional, Sequence
 
 import numpy as np
@@ -810,8 +811,11 @@ def resume_size_scan(run_dir, *, progress: bool = True, checkpoint_every: Option
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise ckpt_lib.CheckpointError(f"{where}: run.json is not a complete grouped scan recipe ({exc})") \
             from None
+    starts_path = os.path.join(run_dir, GROUPED_STARTS)
+    if os.path.isfile(starts_path) and not zipfile.is_zipfile(starts_path):
+        raise ckpt_lib.CheckpointError(f"{where}: {GROUPED_STARTS} is not a valid .npz archive (not a zip file)")
     try:
-        with np.load(os.path.join(run_dir, GROUPED_STARTS)) as data:
+        with np.load(starts_path, allow_pickle=False) as data:
             starts = [np.asarray(data[f"system_{s}"], np.float64) for s in range(len(systems))]
     except (OSError, KeyError, ValueError) as exc:
         raise ckpt_lib.CheckpointError(f"{where}: {GROUPED_STARTS} is missing or corrupt ({exc})") from None

@@ -222,3 +222,21 @@ def test_grouped_scan_overwrite_removes_the_old_systems(tmp_path):
     assert final["labels"] == ["N = 10, d = 0.5"] and final["groups"].tolist() == [0]
     table = _strict_json(out / "summary.json")["size_scan"][0]["bulk_packing_fraction"]
     assert table["std"] is None and "one member" in table["note"]
+
+
+def test_a_hard_killed_runs_staging_is_cleared(tmp_path):
+    """SIGKILL leaves the staging folder behind (no handler runs): the next claim of the folder
+    removes it when its process is gone, so it neither blocks the folder nor lands in it."""
+    import subprocess
+    import sys
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True, check=True)
+    out = tmp_path / "out"
+    stale = out / f"{outputs.STAGING_PREFIX}{int(dead.stdout)}"
+    stale.mkdir(parents=True)
+    (stale / "final.npz").write_bytes(b"half-written")
+    code, _, err = _cli(["pour", *SMALL, "--out", str(out)])
+    assert code == 0, err
+    assert not stale.exists() and (out / "final.npz").is_file()
+    assert not [n for n in os.listdir(out) if n.startswith(outputs.STAGING_PREFIX)]

@@ -86,6 +86,14 @@ def test_pour_then_analyze_then_gsd(tmp_path):
     assert code == 0, err
     _analyse(out, 2, [0.5, 0.5])
     assert [(n, float(d.max())) for n, d in _gsd_frames(out / "final.gsd")] == [(30, 0.5), (30, 0.5)]
+    # the next step: shake the poured bed, starting from the run folder's final.npz (member 0)
+    shaken = tmp_path / "shaken"
+    code, _, err = _cli(["shake", "--from", str(out / "final.npz"), "--n", "30", "--diameter", "0.5", *BOX,
+                         "--cycles", "1", "--passes", "5", *QUIET, "--out", str(shaken)])
+    assert code == 0, err
+    start = outputs.read_final(out / "final.npz")["positions"][0]
+    assert _strict(shaken / "summary.json")["overlaps"] == [0]
+    assert np.abs(outputs.read_final(shaken / "final.npz")["positions"][0] - start).max() < 1.0
 
 
 def test_run_with_a_protocol_list_then_analyze(tmp_path):
