@@ -91,7 +91,7 @@ INIT_METHODS = {
 }
 # One set of pour defaults for the library, the TOML contract and every command: the plateau
 # criterion (the mean height falls by less than 1e-3 d per sphere per 500-sweep window) with the
-# thesis's own cap of 40,000 passes (seed-spec 4.2).
+# thesis's own cap of 40,000 passes (Park 1990, Table 3.2: passes per cycle).
 POUR_DEFAULTS = {"criterion": "plateau", "window": 500, "tolerance": 1e-3, "eps": 1e-6, "max_sweeps": 40_000}
 
 POUR_KEYS = {"criterion", "window", "tolerance", "eps", "max_sweeps", "fortran_mean", "chunk"}

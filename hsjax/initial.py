@@ -269,7 +269,7 @@ def lattice(scene, *, spacing: Optional[float] = None) -> np.ndarray:
 
 
 def layered(scene, key, layers: Sequence[int], *, max_attempts: Optional[int] = None) -> np.ndarray:
-    """The thesis's two-species start (seed-spec 2.2): large spheres on a simple-cubic lattice on the
+    """The thesis's two-species start (its program's 'layer' option, App. B.1): large spheres on a simple-cubic lattice on the
     floor, small spheres inserted at random above them.
 
     The first ``nv * nh * nw`` spheres of the scene must all have the largest diameter ``d_big``;

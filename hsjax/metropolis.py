@@ -1,6 +1,6 @@
 r"""Hard-sphere Metropolis sweeps under gravity: the sequential and the checkerboard strategy.
 
-The move (Park 1990, seed-spec section 3). Sphere ``i`` proposes ``r_i' = r_i + delta * xi`` with
+The move (Park 1990, Sec. 3.2; docs/method.md). Sphere ``i`` proposes ``r_i' = r_i + delta * xi`` with
 ``xi`` uniform in the cube ``(-1, 1)^3`` (a symmetric proposal). The trial is rejected when it
 overlaps another sphere (centre distance ``< (d_i + d_j)/2``, strictly: touching is allowed) or
 leaves the allowed region (floor ``z >= r_i``, optional ceiling, optional side walls; touching a

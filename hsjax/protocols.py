@@ -2,7 +2,7 @@
 
 Every protocol compiles to per-sweep parameter tables (:class:`~hsjax.state.SweepParams`, one
 column per member) fed to the run driver's scan in fixed-length chunks, so a batch of members with
-different lifts, temperatures or freeze masks runs in one jitted call (style guide G8, G10).
+different lifts, temperatures or freeze masks runs in one jitted call.
 
 **Pour** runs the athermal (or any) dynamics until each member has settled. Convergence is tested
 *inside* the jitted scan, per member, so a converged member is frozen from the next sweep on
@@ -15,12 +15,12 @@ Criteria:
   a member has converged when its block mean fell by less than ``tolerance`` per sphere (in units
   of ``m_ref g d_ref``, i.e. a mean centre drop of ``tolerance * d_ref``) from one window to the
   next. It certifies a plateau on a fixed time scale.
-* ``"thesis"``: the thesis's running-mean ratio (seed-spec 4.2). With e(1) the energy before the
+* ``"thesis"``: the thesis's running-mean ratio (Park 1990, App. B.1). With e(1) the energy before the
   first pass and e(p+1) after pass p, ``ebrp`` starts as the mean of e(1..20); after every 100th
   pass ``emean`` = the mean of e(1..p+1), ``ebrat = emean / ebrp``, ``ebrp = emean``; converged
   when ``|ebrat - 1| <= eps``. True means are used; ``fortran_mean=True`` reproduces the listing's
   biased SDEV mean (sum / (n - 1)) for exact replays. The criterion dilutes as 1/k^2 and does not
-  certify a plateau (see the spec); it is here for fidelity.
+  certify a plateau (docs/thesis.md, 'Convergence'); it is here for fidelity.
 * ``"passes"``: exactly ``max_sweeps`` passes (a fixed pass count per shake cycle, as the thesis's
   runs that ended at ``maxpas``).
 
@@ -28,7 +28,7 @@ The criterion's numbers (window, tolerance, eps, pass cap, sphere count) are tra
 leaves of the monitor state, so pours with different settings, and the shake cycles, reuse one
 compiled chunk; only the criterion family and ``fortran_mean`` are compiled in.
 
-**Shake** (seed-spec 5): each cycle lifts every active sphere of a member by the same amplitude
+**Shake** (Park 1990, Sec. 3.3): each cycle lifts every active sphere of a member by the same amplitude
 (a rigid translation, ``SweepParams.lift`` on the first sweep of the cycle) and resettles it with
 the pour rule, with e(1) the energy after the lift. Cycles repeat up to ``cycles`` or, with
 ``stop_when_stalled``, until a member's bulk packing fraction has stopped rising (per member: a

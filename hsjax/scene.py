@@ -460,7 +460,7 @@ def _array(field, value, n):
 
 
 def thesis_scene(**overrides) -> Scene:
-    """The thesis's default pour scene (Park 1990, Table 3.1; seed-spec section 11).
+    """The thesis's default pour scene (Park 1990, Table 3.1; docs/thesis.md).
 
     N = 1000 spheres of d = 0.3 (inches) on a 3.0 x 3.0 floor, insertion height 5.0, periodic in
     x and y, hard floor, free top, ``delta = d / 6``, athermal (``beta = 1e30`` in the thesis).

@@ -3,16 +3,16 @@ r"""Temperature schedules over sweeps, built from ``optax`` schedules, and their
 A schedule maps the sweep count ``t = 0, 1, ...`` of a protocol to the reduced temperature
 ``T*(t)``. It is compiled to a per-sweep table (host, once per protocol) that the run driver feeds
 to the scan in chunks as the ``temperature`` column of :class:`~hsjax.state.SweepParams`
-(style guide G8). A batch of different schedules is a table with one column per member, so K
+(one row per sweep, the scan's ``xs``). A batch of different schedules is a table with one column per member, so K
 schedules x R replicas run in one jitted call.
 
 Kinds (``Schedule.kind`` and the scene-file / command-line spelling):
 
-* ``thesis``: Park's staged anneal (seed-spec 6): ``T* = 15.81, 1.58, 0.158, 0.0158, 0.00316,
+* ``thesis``: Park's staged anneal (Park 1990, Sec. 4.6): ``T* = 15.81, 1.58, 0.158, 0.0158, 0.00316,
   0.00211``. The thesis's pass numbers are cumulative (120k, 280k, 440k, 560k, 680k), giving
   stage lengths 120k / 160k / 160k / 120k / 120k for the last five temperatures, with the
   15.81 stage *inside* the first 120k. How much of it is not stated; ``hot_fraction`` (default
-  0.5, [infer]) is the part of the first stage spent at 15.81. ``stage_lengths`` and ``scale``
+  0.5, our reading) is the part of the first stage spent at 15.81. ``stage_lengths`` and ``scale``
   (multiplies every length; 0.01 gives a 6,800-sweep version) are parameters.
 * ``stages``: any staged schedule, ``temperatures`` and ``lengths`` (one each per stage);
   built with ``optax.join_schedules`` of constant schedules, so every value is exact.
@@ -77,7 +77,7 @@ __all__ = [
 
 THESIS_TEMPERATURES = (15.81, 1.58, 0.158, 0.0158, 0.00316, 0.00211)
 THESIS_STAGE_LENGTHS = (120_000, 160_000, 160_000, 120_000, 120_000)
-THESIS_DENSITY = 1.2334  # g/cm^3, implied by the thesis's Table 4.2 (seed-spec 1.4, 9.2)
+THESIS_DENSITY = 1.2334  # g/cm^3, implied by the masses of the thesis's Table 4.2 (Sec. 4.4; docs/thesis.md)
 INCH = 0.0254  # m
 STANDARD_GRAVITY = 9.8  # m/s^2, the thesis's g
 # The ensemble's sweep counter is int32 (hsjax.state), so no schedule may be longer.
@@ -250,13 +250,13 @@ def _make(kind, num_sweeps, **params) -> Schedule:
 # --------------------------------------------------------------------------- constructors
 def thesis(stage_lengths: Sequence[int] = THESIS_STAGE_LENGTHS, *, hot_fraction: float = 0.5,
            scale: float = 1.0, temperatures: Sequence[float] = THESIS_TEMPERATURES) -> Schedule:
-    """The thesis's staged anneal (seed-spec 6).
+    """The thesis's staged anneal (Park 1990, Sec. 4.6).
 
     Args:
         stage_lengths: sweeps of the stages ending at T* = 1.58, 0.158, 0.0158, 0.00316, 0.00211
             (cumulative 120k / 280k / 440k / 560k / 680k in the thesis). The first stage starts
             at 15.81.
-        hot_fraction: part of the first stage spent at T* = 15.81 ([infer]: not stated).
+        hot_fraction: part of the first stage spent at T* = 15.81 (not stated in the thesis; 0.5 is our reading).
         scale: multiplies every stage length (0.01 = a 1/100 version); lengths are rounded and
             kept >= 1.
         temperatures: the six T* values.

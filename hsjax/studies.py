@@ -1,6 +1,6 @@
 """Batched studies in one call: system-size scans and schedule sweeps.
 
-**Size scans** (:func:`size_scan`, ``hsjax scan``). The thesis's study (seed-spec 9: N = 64,
+**Size scans** (:func:`size_scan`, ``hsjax scan``). The thesis's study (Park 1990, Sec. 4.4: N = 64,
 125, 216, 343 with d = 0.75, 0.55, 0.45, 0.40 in the same 3 x 3 x 5 box, plus 1000 with d = 0.3)
 runs in one call, in one of two layouts (``layout=``):
 
