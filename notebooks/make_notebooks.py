@@ -58,7 +58,7 @@ NB1 = [
     This notebook pours one random packing of hard spheres under gravity with **hsjax** and
     analyses it the way Park (1990, *Simulation of Random Packing of Hard Spheres using Monte
     Carlo Method*, NJIT) did, so that each number can be set beside the thesis's
-    (`seed-spec.md`, section 9).
+    (Park 1990, Sec. 4 and Appendix C; docs/thesis.md).
 
     **The model.** N equal hard spheres of diameter d = 0.3 in sit on a 3 x 3 in floor, periodic
     in x and y, with a hard floor at z = 0 and a free top. They start at random, non-overlapping
@@ -113,7 +113,7 @@ print(f"N = {scene.num_spheres}, box = {tuple(round(float(v), 4) for v in scene.
     "plateau" criterion averages the potential energy over windows of 500 passes. A member
     has settled when that average falls by less than 2e-4 d per sphere from one window to
     the next. The thesis's own running-mean criterion is available as `criterion="thesis"`,
-    but it does not certify a plateau (seed-spec 4.2). The pass cap `MAX_SWEEPS` ends a pour
+    but it does not certify a plateau (docs/thesis.md, 'Convergence'). The pass cap `MAX_SWEEPS` ends a pour
     that has not settled. The thesis ran "more than a hundred thousand passes" for its tables,
     so a quick pour is a young bed: it is still compacting slowly.
     """),
@@ -286,7 +286,7 @@ fig.tight_layout()
     md("""
     ## Side by side with the thesis
 
-    The thesis's values are from its 1000-sphere pour (seed-spec 9.2), run "more than a
+    The thesis's values are from its 1000-sphere pour (Sec. 4 and Appendix C), run "more than a
     hundred thousand passes". A quick run is a smaller, younger bed: expect a lower packing
     fraction and fewer contacts. A small system also scatters more, because the bulk region
     holds only a few hundred spheres.
@@ -342,7 +342,7 @@ NB2 = [
     15.81, and lowers T* in stages (1.58, 0.158, 0.0158, 0.00316, 0.00211) over 680,000
     passes. The bed reached a packing fraction of **0.618**. The same system poured
     athermally (T* = 0, the thesis's beta = 1e30) reached only **0.565** after 550,000 passes
-    (seed-spec 6). T* is the barometric scale height in diameters: at T* = 1 an upward move
+    (Park 1990, Sec. 4.6). T* is the barometric scale height in diameters: at T* = 1 an upward move
     of one diameter is accepted with probability 1/e. A hot bed is a gas, whose spheres
     leave their cages freely. Cooling it slowly lets it find denser arrangements before it
     freezes.
@@ -363,7 +363,7 @@ NB2 = [
     measured at the end is then that of a mechanically settled bed, not of a bed still
     vibrating at the last T*.
 
-    **Caveat (seed-spec 6).** L = 4d exactly, so a 4 x 4 square layer fits the periodic cell
+    **Caveat.** L = 4d exactly, so a 4 x 4 square layer fits the periodic cell
     perfectly. The thesis's 0.62 may partly reflect this commensurate ordering; q6 is
     reported to look for it.
 
@@ -500,7 +500,7 @@ for k, name in enumerate(names):
     ends loosest. The ordering is not yet a statement about annealing. With `QUICK = False`
     every stage is 20 times longer, and the replicas resolve differences of about 0.01. The
     question is then whether the annealed beds pull ahead of the T* = 0 pour, as the
-    thesis's did. Seed-spec 10 suggests the next steps: longer schedules, larger N and a
+    thesis's did. The next steps: longer schedules, larger N and a
     box that is not commensurate with the spheres.
     """),
     code("""
@@ -529,7 +529,7 @@ NB3 = [
 
     Sec. 4.4 of the thesis asks whether its 1000-sphere results depend on system size. It
     keeps the same 3 x 3 x 5 in box and changes the diameter, so that the box is L/d = 4 to
-    10 diameters wide. Each size was poured three times (seed-spec 9.2):
+    10 diameters wide. Each size was poured three times (Sec. 4.4):
 
     | N | d (in) | L/d | phi (thesis) |
     |---|---|---|---|
