@@ -1,7 +1,7 @@
 """Independent references and statistics for ``tests/test_physics.py``.
 
 Nothing here imports hsjax: the exact results and closed forms are coded from
-``shared/docs/validation.md`` (sections 1, 3) so that they can be checked without trusting the
+their published sources (named at each function) so that they can be checked without trusting the
 library. Conventions: d = 1, h = z - d/2 (height of a centre above its lowest position),
 eta = (pi/6) rho d^3, n_A = N d^2 / A.
 """
@@ -18,7 +18,7 @@ HG_B = (9.0, -19.0, 47.0 / 3.0, -2.635232, -1.265575, 0.041212, 0.248245, -0.096
 
 
 def z_hansen_goos(eta):
-    """Hansen-Goos (2016) fit to Kolafa et al. (2004): Z = beta P / rho (validation.md 1.1)."""
+    """Hansen-Goos (2016) fit to Kolafa et al. (2004): Z = beta P / rho (J. Chem. Phys. 144, 164506)."""
     eta = np.asarray(eta, dtype=np.float64)
     poly = sum(b * eta**i for i, b in enumerate(HG_B))
     return 8.0 * np.log1p(-eta) / eta + poly / (1.0 - eta) ** 3
@@ -42,7 +42,7 @@ def box_side_for(n, eta, d=1.0):
 
 # ------------------------------------------------------------------ LDA sedimentation profile
 class LDAProfile:
-    """Closed-form CS local-density profile of a hard-sphere column (validation.md 3.3).
+    """Closed-form CS local-density profile of a hard-sphere column (Biben, Hansen & Barrat 1993).
 
     Bottom packing fraction from (6 eta_b / pi) Z_CS(eta_b) = n_A / T*; then
     h(eta) = T* [ln(eta_b / eta) + mu_ex(eta_b) - mu_ex(eta)] (monotonic), tabulated on eta.
@@ -138,7 +138,7 @@ def contact_density(counts, edges, snapshots, area, fit_max=0.05, degree=2):
     """rho(h -> 0+) from a height histogram (counts summed over ``snapshots`` configurations).
 
     Bins of width w give rho_i = counts_i / (snapshots * area * w); a quadratic in the bin centre
-    over [0, fit_max] is extrapolated to h = 0 (validation.md 3.1).
+    over [0, fit_max] is extrapolated to h = 0 (the wall contact value).
     """
     counts = np.asarray(counts, dtype=np.float64)
     width = np.diff(edges)

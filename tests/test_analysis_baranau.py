@@ -217,7 +217,7 @@ def test_thesis_g_code_peaks_of_slab_follow_the_literature(slab):
     assert peaks[0] == pytest.approx(1.1)
     np.testing.assert_allclose(peaks[1:], [2.0, 2.65, 3.50, 4.35], atol=0.2 + 1e-9)
     # Without the bin width and density, g_code of an unbounded packing tends to
-    # n d^3 * 0.2 = 0.247 (seed-spec 8.4); in a slab of finite depth shells leave the bed, so
+    # n d^3 * 0.2 = 0.247 (the thesis's g_code, App. B.5); in a slab of finite depth shells leave the bed, so
     # at 4-6 d it stays below that, as in the thesis's C.7 / C.8 (~0.17 for a 9 d bed).
     tail = np.mean(code.g_code[code.midpoints_over_d > 4])
     assert 0.15 < tail < 6 * NFO_PACKING_FRACTION / np.pi * 0.2
@@ -236,7 +236,7 @@ def test_steinhardt_matches_freud(cube):
         np.testing.assert_allclose(result.averaged[k], averaged.particle_order, atol=1e-4)
         # With 12 neighbours everywhere, bond and particle averages of q_lm coincide.
         assert result.global_order[k] == pytest.approx(reference.order, abs=1e-4)
-    # Random packing: global Q6 small, mean local q6 0.4-0.5 (validation.md 4.1).
+    # Random packing: global Q6 small, mean local q6 0.4-0.5 (about 0.44 within 1.2 d).
     assert result.global_order[1] < 0.05
     assert 0.40 < result.local_mean[1] < 0.50
     within = steinhardt_order(positions, diameters, box, PERIODIC, degrees=(6,), cutoff=1.2)

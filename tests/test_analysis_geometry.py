@@ -74,7 +74,7 @@ def test_lens_volume_matches_quadrature(a, b, c):
 
 
 def test_lens_volume_equals_thesis_delta_form():
-    # Seed-spec 8.2: the thesis's V = (pi/3)[2a^3 + 2b^3 + c^3 - 3c(delta^2 + b^2)] with
+    # Park 1990, App. B.3 (spherical growth): the thesis's V = (pi/3)[2a^3 + 2b^3 + c^3 - 3c(delta^2 + b^2)] with
     # delta = (a^2 + c^2 - b^2) / (2c) is the same lens for a - b < c < a + b.
     rng = np.random.default_rng(1)
     a = rng.uniform(1.0, 4.0, 200)

@@ -1,7 +1,7 @@
 """Coordination, g(r), nearest neighbours, order, Voronoi and segregation on exact cases.
 
 Reference values: closed forms for lattices (simple cubic q4 = sqrt(7/12), q6 = sqrt(1/8);
-fcc / hcp q values from validation.md 4.1, checked there with freud), exact radical-plane
+fcc / hcp q values with 12 neighbours as freud computes them), exact radical-plane
 positions, and hand-counted synthetic configurations.
 """
 
@@ -28,7 +28,7 @@ from hsjax.analysis import (
 )
 
 PERIODIC = (True, True, True)
-Q_TOL = 1e-5  # validation.md test 15
+Q_TOL = 1e-5  # perfect lattices: q to 1e-5
 
 
 def simple_cubic(cells=5, spacing=1.0):

@@ -77,7 +77,7 @@ def test_bad_search_parameters_are_rejected_with_their_names():
 
 # --------------------------------------------------------------------------- anneal: q6 criterion
 def test_crystal_references_match_the_published_lattice_values():
-    # validation.md 4.1 / case 15: perfect fcc and hcp with 12 neighbours, to 1e-5
+    # perfect fcc and hcp with 12 neighbours, to 1e-5
     q = anneal_search.crystal_q6()
     assert q["fcc"] == pytest.approx(0.574524, abs=1e-5)
     assert q["hcp"] == pytest.approx(0.484761, abs=1e-5)

@@ -1,12 +1,12 @@
 """Statistical-physics validation of the Metropolis sampler against exact and independent results.
 
-References (all in ``shared/docs/validation.md``, coded independently in ``tests/physics_refs.py``):
+References (coded independently in ``tests/physics_refs.py``, which names their sources):
 
-* N = 1 barometric law (3.2): p(h) = exp(-h/lambda)/lambda, lambda_i = T* d_ref (d_ref/d_i)^3.
-* Hard-wall sum rule (3.1): rho(contact) d^3 = n_A / T*, exact for any N.
-* Bulk equation of state (1.2): Z = 1 + 4 eta g(d+) against Hansen-Goos (3.98388, 6.94503).
+* N = 1 barometric law (exact): p(h) = exp(-h/lambda)/lambda, lambda_i = T* d_ref (d_ref/d_i)^3.
+* Hard-wall sum rule (the contact theorem): rho(contact) d^3 = n_A / T*, exact for any N.
+* Bulk equation of state (Hansen-Goos 2016): Z = 1 + 4 eta g(d+) against Hansen-Goos (3.98388, 6.94503).
 * sequential and checkerboard strategies sample the same equilibrium (a two-sample test).
-* LDA sedimentation profile far above the floor (3.3).
+* LDA sedimentation profile far above the floor (local density approximation).
 
 Statistics. Every estimate's standard error comes from the spread over *independent ensemble
 members* (member means, or a delete-one-member jackknife for non-linear estimators such as a fitted
@@ -199,7 +199,7 @@ def test_barometric_law_polydisperse_masses():
 
 
 # ======================================================================= 2. hard-wall sum rule
-BIN = 0.005  # [d] height bins for the contact extrapolation (validation.md 3.1)
+BIN = 0.005  # [d] height bins for the contact extrapolation (quadratic fit over [0, 0.05 d])
 
 
 def slab_run(n, side, t_star, members, equilibrate, production, every, *, max_move=0.15,
@@ -254,7 +254,7 @@ def slab_run(n, side, t_star, members, equilibrate, production, every, *, max_mo
 
 
 def check_sum_rule(data, tolerance):
-    """sum_i rho_i(contact) d^3 = sum_i (m_i/m_ref) N_i / (A T*) (validation.md 3.1)."""
+    """sum_i rho_i(contact) d^3 = sum_i (m_i/m_ref) N_i / (A T*): the floor carries the whole weight."""
     exact = data["exact"]
 
     def estimator(total, k):
@@ -297,15 +297,15 @@ def test_hard_wall_sum_rule_reduced():
 
 @pytest.fixture(scope="module")
 def slab200():
-    """The validation.md slab: N = 200, L = 6 d, T* = 1 (n_A = 5.556), 8 x 14000 sweeps."""
+    """The sum-rule slab: N = 200, L = 6 d, T* = 1 (n_A = 5.556), 8 x 14000 sweeps."""
     return slab_run(200, 6.0, 1.0, members=8, equilibrate=3000, production=14000, every=4, seed=40)
 
 
 @pytest.mark.slow
 def test_hard_wall_sum_rule_full(slab200):
-    """rho(contact) d^3 = n_A/T* = 5.5556 within 5 % (validation.md test 4).
+    """rho(contact) d^3 = n_A/T* = 5.5556 within 5 % (exact sum rule).
 
-    Standard error ~1 % (jackknife over 8 members; the doc's feasibility run gives 1.3 % for 2e5
+    Standard error ~1 % (jackknife over 8 members; an independent single-chain run gave 1.3 % for 2e5
     sweeps of one chain), so 5 % is >= 3.5 standard errors (asserted).
     """
     check_sum_rule(slab200, 0.05)
@@ -314,7 +314,7 @@ def test_hard_wall_sum_rule_full(slab200):
 def lda_rows(data, lows, width=0.5):
     """Measured density in bins [lo, lo + width] against two LDA predictions, with jackknife errors.
 
-    * ``closed``: the closed-form CS column of validation.md 3.3 (normalised to the whole n_A).
+    * ``closed``: the closed-form Carnahan-Starling LDA column, ``physics_refs.LDAProfile`` (normalised to the whole n_A).
     * ``local``: mechanical equilibrium gives P_zz(h) = m g n_above(h) exactly, with n_above the
       measured number of spheres per area above h; the LDA closure P_zz = P_CS(rho(h)) then
       predicts rho(h) = rho_CS(beta P = n_above(h) / T*). This tests the local equation of state
@@ -348,8 +348,8 @@ def lda_rows(data, lows, width=0.5):
 @pytest.mark.slow
 def test_hard_wall_sum_rule_polydisperse():
     """Binary 50:50, d = 1 and 0.8 (masses 1 and 0.512), N = 120, L = 5 d, T* = 1:
-    rho_1(contact) + rho_2(contact) = (60 + 60 x 0.512) / (25 T*) = 3.629 (validation.md 3.1,
-    test 4 polydisperse). Each species' contact is at its own h_i = z - d_i/2 = 0; a floor bound of
+    rho_1(contact) + rho_2(contact) = (60 + 60 x 0.512) / (25 T*) = 3.629 (the sum rule,
+    polydisperse). Each species' contact is at its own h_i = z - d_i/2 = 0; a floor bound of
     d_max/2 for both species, or masses not ~ d^3, moves the sum by far more than the tolerance.
 
     16 members x 6000 sweeps after 1500. Trial runs with 8 members gave jackknife errors of 2.4 %
@@ -372,9 +372,9 @@ def test_lda_profile_far_from_floor(slab200):
     * Local (hydrostatic) LDA: rho(h) = rho_CS(n_above(h) / T*) within 2.5 % (jackknife errors
       <= 0.7 %, asserted; measured deviations <= 1.3 %; CS itself is ~0.3 % off the exact EOS here).
       A wrong gravity weight, temperature or a non-equilibrium column breaks this at any height.
-    * Closed-form CS column (validation.md 3.3, normalised to the whole n_A) on 5-7 d within 8 %:
+    * Closed-form CS column (``physics_refs.LDAProfile``, normalised to the whole n_A) on 5-7 d within 8 %:
       it is systematically low (-4 % at 5 d to -6 % at 7 d here), because the layered wall region
-      holds more spheres than the LDA bottom, so validation.md's "5 % beyond 5 d" holds only up to
+      holds more spheres than the LDA bottom, so the usual "5 % beyond 5 d" holds only up to
       ~6 d for this slab.
     """
     data = slab200
@@ -400,7 +400,7 @@ def test_bulk_equation_of_state(eta, max_move):
 
     g(d+) by quadratic extrapolation of g(r) over [d, 1.08 d] (bins 0.005 d, exact shell volumes),
     pair distances every 5 sweeps of 8 members x 2500 sweeps after 1000 sweeps melting the simple
-    cubic start. Jackknife error of Z ~0.25 % (validation.md 1.4: 0.15-0.25 % for 2e4 sweeps), so
+    cubic start. Jackknife error of Z ~0.25 % (independent N = 512 runs: 0.15-0.25 % for 2e4 sweeps), so
     1 % is >= 3.5 standard errors (asserted); the known quadratic-fit bias is 0.1-0.2 %.
     """
     n, members, every = 512, 8, 5
