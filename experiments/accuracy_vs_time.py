@@ -16,7 +16,7 @@ baseline value), every setting run as one ensemble of R independent replicas:
 3. **bulk Z**: Z = beta P / rho = 1 + 4 eta g(d+) at eta = 0.4, fully periodic, no gravity
    (N = 108 in ``--reduced``, 512 in the full form), from a pair-distance histogram every 5 sweeps
    (quadratic extrapolation over [d, 1.08 d], the estimator of ``tests/test_physics.py``), against
-   the Hansen-Goos equation of state (validation.md 1.2: Z_HG = 6.94503, accurate to ~1e-4).
+   the Hansen-Goos equation of state (Hansen-Goos 2016: Z_HG = 6.94503, accurate to ~1e-4).
    Knobs: production sweeps, delta, strategy, dtype, the Verlet list (default: no list),
    replicas.
 
@@ -250,7 +250,7 @@ def anneal_settings(reduced):
 
 # ------------------------------------------------------------------ 3. bulk Z at eta = 0.4
 ETA = 0.4
-BIN = 0.005  # [d], validation.md 1.3
+BIN = 0.005  # [d], pair-distance bins of the contact extrapolation
 EDGES = 1.0 + BIN * np.arange(21)  # [d, 1.1 d]
 
 
@@ -258,7 +258,7 @@ EDGES = 1.0 + BIN * np.arange(21)  # [d, 1.1 d]
 class ZKnobs:
     sweeps: int = 2000           # production sweeps (histogram every 5)
     equilibrate: int = 300       # sweeps melting the lattice (timed too)
-    delta: float = 0.15          # [d]; acceptance ~0.3 at eta = 0.4 (validation.md 1.4)
+    delta: float = 0.15          # [d]; acceptance ~0.3 at eta = 0.4 (measured)
     strategy: str = "sequential"
     dtype: str = "float32"
     replicas: int = 8
@@ -534,7 +534,7 @@ EOS point take >= 1000-2000 sweeps after the melt (250-500 sweeps of 8 replicas 
 low; 2000 sweeps agree with Hansen-Goos to -0.1 +- 0.3 % even at N = 108). *Publication
 figure*: buy accuracy with replicas and convergence, nothing else: plateau tolerance <= 3e-4
 (1.5x the sweeps, no detectable shift), 12-32 replicas (se ~ 1/sqrt(R); one jitted call), N >= 512
-and >= 1e4 sweeps for Z (validation.md: 0.15-0.25 %); quote the spread over replicas. Keep
+and >= 1e4 sweeps for Z (independent runs: 0.15-0.25 %); quote the spread over replicas. Keep
 float32 (float64 agrees within the errors and costs 1.0-1.3x here), sequential (checkerboard
 gives the same answers but was 4x (pour) to 21x (Z) slower on this CPU; it is for GPUs and large
 N), and the default neighbour kernel and skin: they only set speed. The Verlet list and the

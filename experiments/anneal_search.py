@@ -64,18 +64,18 @@ from thesis_common import format_stat, load_average, replica_stats
 
 DEFAULT_OUT = os.path.join(HERE, "results", "past_thesis")
 T_END = schedules.THESIS_TEMPERATURES[-1]  # 0.00211, the thesis's last stage
-# Thesis stage lengths per temperature (seed-spec 6; the 15.81 stage is half of the first 120k,
+# Thesis stage lengths per temperature (Park 1990, Sec. 4.6; the 15.81 stage is half of the first 120k,
 # hsjax.schedules.thesis's hot_fraction = 0.5): 60k, 60k, 160k, 160k, 120k, 120k.
 THESIS_LENGTHS = (60_000, 60_000, 160_000, 160_000, 120_000, 120_000)
 FAMILIES = ("pour", "staged", "exponential", "cosine")
 SCENES = {
     # name: (n, diameter [in], box [in]); the thesis's Sec. 4.6 system and a larger one whose
-    # side L / d = 6.67 is not an integer (seed-spec 6 caution, 10.3)
+    # side L / d = 6.67 is not an integer (L = 4 d is commensurate: a 4 x 4 layer fits)
     "thesis64": (64, 0.75, (3.0, 3.0, 5.0)),
     "n216": (216, 0.45, (3.0, 3.0, 5.0)),
 }
 REGION = dict(floor_margin=1.0, top_margin=1.0)  # [d]; see the module docstring
-THESIS_ANNEALED, THESIS_POURED = 0.618, 0.565  # seed-spec 6 (measure not stated in the thesis)
+THESIS_ANNEALED, THESIS_POURED = 0.618, 0.565  # Park 1990, Sec. 4.6 (measure not stated in the thesis)
 
 
 # --------------------------------------------------------------------------- schedules
@@ -393,7 +393,7 @@ def interpretation(result) -> list:
         out.append(f"- Excluded as partly crystalline: {r['family']} from T*0 = {r['start']:g} at {r['budget']} "
                    f"sweeps, packing fraction {format_stat(r['phi_bulk'])} but q6 {format_stat(r['q6'])} >= "
                    f"{result['q6']['threshold']:.3f}. The densest packings in this commensurate box start "
-                   "to order, as the thesis's L = 4 d set-up invites (seed-spec 6).")
+                   "to order, as the thesis's L = 4 d set-up invites (a 4 x 4 layer fits its periodic cell).")
     k = len({(r["family"], r["start"]) for r in rows})
     out.append(f"- Selection bias: each budget's winner is the best of {k} candidates, so its mean is "
                "biased upward by roughly one standard error (the expected maximum of several noisy "

@@ -358,7 +358,7 @@ def report(data, made, fig_dir: Path, report_path: Path, results: Path, rebuilt:
          f"Rebuilt with `{rebuilt}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}. "
          f"Results read from `{results.resolve().relative_to(REPO) if results.resolve().is_relative_to(REPO) else results}`.",
          "", "Every hsjax number is **mean ± spread (sample standard deviation over independent replicas, n = replicas)**. "
-         "Thesis values are from seed-spec section 9 (Appendix C tables and text). z is vertical (the thesis's y); "
+         "Thesis values are from Park (1990): its Appendix C tables and the text of Sec. 4 (docs/thesis.md). z is vertical (the thesis's y); "
          "lengths are in inches (d = 0.3 in for the 1000-sphere beds).", ""]
     L += ["## Machines, forms and wall times", ""]
     rows = []
@@ -470,7 +470,7 @@ def report(data, made, fig_dir: Path, report_path: Path, results: Path, rebuilt:
                   "Q6 are larger in the 4 d box than in the 4.5 d control, the commensurate box adds to it. This is not "
                   "a denser *random* packing.", ""]
         L += ["Reading q6 (12 nearest neighbours): the poured 1000-sphere bed above has a local q6 of ~0.35 and a global "
-              "Q6 of ~0.03; fcc / hcp crystals have 0.575 / 0.485 (validation.md 4.1). At N = 64 the global Q6 of a random "
+              "Q6 of ~0.03; fcc / hcp crystals have 0.575 / 0.485 (perfect lattices, 12 neighbours). At N = 64 the global Q6 of a random "
               "bed is larger (a sum over few bonds, ~1/sqrt(bonds)). A gain of φ that came with a clear rise of q6 (and of "
               "Q6) in the 4 d box but not in the 4.5 d control would be ordering favoured by the commensurate box; a gain "
               "with Q6 staying at the quenched beds' level would be denser random packing.", ""]
@@ -501,16 +501,16 @@ def report(data, made, fig_dir: Path, report_path: Path, results: Path, rebuilt:
 
     L += ["## Why the numbers differ", "",
           "- **Unconverged runs, on both sides.** The thesis's own convergence test (running-mean ratio) dilutes as "
-          "1/k² and does not certify a plateau (seed-spec 4.2); its runs ended at pass caps of 1e5-4e5. hsjax's plateau "
+          "1/k² and does not certify a plateau (docs/thesis.md, 'Convergence'); its runs ended at pass caps of 1e5-4e5. hsjax's plateau "
           "criterion and pass caps are recorded per replica. A T* = 0 Metropolis bed compacts logarithmically slowly, "
           "so any finite run is a lower bound of its plateau; the reduced forms are far shorter still.",
           "- **The thesis's analysis wrapped vertically.** Its analysis programs (B.2-B.6) used a y (vertical) periodic "
-          "image that the physical bed does not have (seed-spec 9.7), and its spherical-growth samples were not "
+          "image that the physical bed does not have (docs/thesis.md), and its spherical-growth samples were not "
           "clipped to the bed, so they lose volume to the space below the floor and above the free surface (hence its "
           "values falling with radius and with the 2 d / 3 d / 4 d column). hsjax's 'thesis form' reproduces the "
           "unclipped samples but never wraps through the floor; its 'corrected' form uses only samples inside the bed.",
           "- **Different central regions.** The thesis's coordination 'central 563 spheres' vs its listing's bounds "
-          "(~110 spheres) are inconsistent (seed-spec 9.6 item 10); hsjax uses the bulk region 3 d above the floor to 2 d "
+          "(~110 spheres) are inconsistent (Sec. 4.1 vs App. B.2); hsjax uses the bulk region 3 d above the floor to 2 d "
           "below the top and reports the region with each number.",
           "- **Coordination depends on the tolerance**, and near-contacts of a random packing are dense (g(r) diverges "
           "at contact), so Z(1.01 d), Z(1.05 d), Z(1.10 d) differ by ~1 contact each. The Voronoi face count the thesis "
@@ -528,7 +528,7 @@ def report(data, made, fig_dir: Path, report_path: Path, results: Path, rebuilt:
           "passes: ~1e-3 d after 2e4 passes here, 6.6e-6 d after the thesis's 4.15e5), so Z(1.01 d) is far below the "
           "thesis's while Z(1.10 d), which is insensitive to the last few 1e-3 d, already agrees.",
           "- **Corrected density.** The thesis's correction φ (D_mnn / d)³ is arithmetically inconsistent (0.5335 × 1.0000198 "
-          "= 0.53351, printed 0.5338; seed-spec 9.2). It is a tiny correction (the cube of a ratio within 1e-4 of 1) and "
+          "= 0.53351, printed 0.5338; Sec. 4.5). It is a tiny correction (the cube of a ratio within 1e-4 of 1) and "
           "is reported here only for completeness.",
           "- **NN distances and float32.** The thesis's C.9 bins are 2e-6 d. The default hsjax sampler is float32, whose "
           "coordinate spacing (~1e-7 in at 1-3 in, ~1e-6 d) is comparable; `--float64` runs the sampler in double "

@@ -1,7 +1,7 @@
 """Past the thesis: size segregation by shaking (the Brazil-nut effect) with one large intruder.
 
 The thesis's program descends from the 2-D segregation code of Rosato et al. (Phys. Rev. Lett.
-58, 1038 (1987), "Why the Brazil nuts are on top"; seed-spec 10.2) but its runs are monodisperse.
+58, 1038 (1987), "Why the Brazil nuts are on top"; thesis Sec. 5, ref. 37) but its runs are monodisperse.
 Here one large sphere of diameter D = ``--ratio`` x d (default 3 d) starts on the floor of a bed
 of small spheres (d = 0.3 in, the thesis's) and the bed is shaken with the thesis's protocol
 (:func:`hsjax.protocols.shake`: every cycle a rigid uniform lift of all spheres by the amplitude,

@@ -1,11 +1,11 @@
-"""Thesis annealing study (Park 1990, Sec. 4.6, Table "4.3"; seed-spec 6).
+"""Thesis annealing study (Park 1990, Sec. 4.6, Table "4.3").
 
 64 spheres of d = 0.75 in on the 3 x 3 in floor (periodic x, y; L = 4 d), delta = d/6, started
 from random insertion. Two groups of ``--replicas`` members run as one ensemble:
 
 * **annealed**: the thesis's staged schedule T* = 15.81 -> 1.58 -> 0.158 -> 0.0158 -> 0.00316
   -> 0.00211 with the thesis's cumulative pass numbers 120k / 280k / 440k / 560k / 680k
-  (:func:`hsjax.schedules.thesis`; half of the first 120k at 15.81, [infer]), times ``--scale``;
+  (:func:`hsjax.schedules.thesis`; half of the first 120k at 15.81, our reading), times ``--scale``;
 * **not annealed**: athermal (T* = 0, the thesis's beta = 1e30) for the same number of passes;
   its density is also recorded at 550k x scale passes, the thesis's comparison point (0.565).
 

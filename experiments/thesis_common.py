@@ -1,6 +1,6 @@
 """Shared helpers of the thesis-reproduction studies (``experiments/thesis_*.py``).
 
-The studies reproduce Park (1990) side by side with the thesis's numbers (seed-spec section 9).
+The studies reproduce Park (1990) side by side with the thesis's numbers (Park 1990, Sec. 4 and Appendix C).
 Each script pours / shakes / anneals an ensemble of ``--replicas`` independent packings in one
 jitted call, analyses every replica with :mod:`hsjax.analysis`, and writes a JSON file (plus CSV
 tables) into ``--out`` (default ``experiments/results/thesis``). ``make_report.py`` reads them.
@@ -202,7 +202,7 @@ def bed_packing_fraction(positions, diameters, box, periodic=(True, True, False)
 
 def thesis_tables(positions, diameters, box, periodic=(True, True, False), active=None, *,
                   nn_bin_width=2e-6, voronoi=True, spherical=True) -> dict:
-    """Every thesis analysis (seed-spec 8) of a batch of packings: per replica and over replicas.
+    """Every thesis analysis (Park 1990, App. B.2-B.6) of a batch of packings: per replica and over replicas.
 
     Args:
         positions: ``(B, N, 3)`` [in].

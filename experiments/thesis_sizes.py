@@ -1,4 +1,4 @@
-"""Thesis system-size study (Park 1990, Sec. 4.4, Fig. 4.10; seed-spec 9.2).
+"""Thesis system-size study (Park 1990, Sec. 4.4, Fig. 4.10).
 
 N = 64 / 125 / 216 / 343 spheres of d = 0.75 / 0.55 / 0.45 / 0.40 in, plus the 1000 of
 d = 0.3 in, all in the 3 x 3 in floor (periodic x, y), delta = d/6, athermal, poured in **one**
