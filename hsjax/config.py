@@ -34,6 +34,20 @@ Contract (keys are case-sensitive; unknown keys are an error)::
     [[protocol]]
     kind = "sample"                 # sweeps, equilibrate, every
 
+A size scan is a scene file with a ``[scan]`` table instead of ``n`` and ``diameter``::
+
+    box = [3.0, 3.0, 5.0]
+    replicas = 3                    # members per system
+    [scan]
+    systems = [[64, 0.75], [125, 0.55]]   # [n, diameter] of each system
+    layout = "auto"                 # "padded" | "grouped" | "auto"; workers = threads (grouped)
+    max_move_fraction = 0.1667      # each system's delta / d
+    [[protocol]]
+    kind = "pour"
+
+It takes only ``box``, ``temperature``, ``thermal``, ``dtype``, ``strategy``, ``seed``,
+``replicas``, ``scan`` and ``protocol``: any other key would be ignored, and is an error.
+
 Protocols run in order on the same ensemble. A key the protocol would ignore is an error too:
 ``window`` / ``tolerance`` outside the plateau criterion, ``eps`` / ``fortran_mean`` outside the
 thesis one, the settling keys of a shake with ``passes``, ``patience`` / ``min_rise`` without
@@ -155,14 +169,18 @@ class ScanSpec:
     """A parsed scene file with a ``[scan]`` table: a size scan, run by
     :func:`hsjax.studies.size_scan` (``hsjax run`` does).
 
-    Attributes:
-        systems: ``[(n, diameter), ...]``.
+    Args:
+        systems: ``[(n, diameter), ...]``: the systems, each n spheres of one diameter.
         box: ``(Lx, Ly, H)`` shared by every system [length].
         protocols: the protocol list every system runs.
-        seed: the scan's seed; replicas: members per system.
+        seed: the scan's seed.
+        replicas: members per system.
         temperature, thermal, dtype, strategy: the systems' common scene settings.
-        layout: ``"auto"``, ``"padded"`` or ``"grouped"``; workers: grouped threads (None: auto).
-        max_move_fraction: each system's delta / d.
+        layout: ``"padded"`` (one ensemble padded to the largest n), ``"grouped"`` (one ensemble
+            per system, side by side in threads) or ``"auto"`` (grouped on a CPU, padded on an
+            accelerator).
+        workers: threads of the grouped layout (None: the CPU count).
+        max_move_fraction: each system's delta / d, in (0, 0.5].
     """
 
     systems: list

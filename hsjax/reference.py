@@ -487,6 +487,25 @@ def _schedule_section() -> List[str]:
     return lines + [""]
 
 
+def _scan_section() -> List[str]:
+    """``[scan]``: its keys, defaults from :class:`hsjax.config.ScanSpec`, meanings from its
+    docstring."""
+    import dataclasses
+
+    from . import config
+
+    fields = {f.name: f.default for f in dataclasses.fields(config.ScanSpec)}
+    meanings = docstring_args(config.ScanSpec)
+    rows = []
+    for key in sorted(config.SCAN_KEYS):
+        default = "required" if key == "systems" else _code(_value(fields.get(key)))
+        rows.append((key, default, [], meanings.get(key, "")))
+    return (["## `[scan]`: a size scan", "",
+             "With this table the file describes a size scan (`hsjax run` runs it like `hsjax scan`). Its "
+             "other keys may only be " + ", ".join(f"`{k}`" for k in sorted(config.SCAN_TOP_KEYS - {"scan"}))
+             + ".", ""] + _key_table(rows, rules_column=False) + [""])
+
+
 def scene_file_reference() -> str:
     """The Markdown reference of the TOML scene file (``docs/scene-file.md``)."""
     from . import config
@@ -497,6 +516,7 @@ def scene_file_reference() -> str:
         "replicas": "independent packings (ensemble members) run side by side",
         "init": "the starting configuration (below)",
         "protocol": "the list of protocols, run in order (below)",
+        "scan": "a size scan instead of one scene (below)",
     }
     reader_keys = sorted(set(config.TOP_KEYS) - set(config.SCENE_KEYS))
     lines = ["# Scene-file reference", "",
@@ -513,6 +533,7 @@ def scene_file_reference() -> str:
     lines += ["## Top-level keys: the run", ""]
     lines += _key_table(_reader_rows(reader_keys, top_meanings)) + [""]
     lines += _init_section()
+    lines += _scan_section()
     lines += _protocol_section()
     lines += _schedule_section()
     del Scene
