@@ -540,7 +540,11 @@ NB3 = [
     | 1000 | 0.30 | 10 | 0.555 +- 0.015 |
 
     Its conclusion was that there is no size dependence. `hsjax.studies.size_scan` runs all
-    the sizes and replicas as **one ensemble**, in one jitted call.
+    the sizes and replicas in one call. This notebook uses its **padded** layout: one ensemble,
+    one jitted program. (The other layout, `layout="grouped"`, the default on a CPU, gives each
+    system its own unpadded ensemble and runs them side by side in threads; on a CPU it is the
+    faster one, because a CPU executes every padding slot. Both give every member the same start
+    and agree in distribution.)
 
     ## Padding: how different N share one compiled kernel
 
@@ -586,7 +590,7 @@ REPLICAS = QUICK_REPLICAS if QUICK else FULL_REPLICAS
 MAX_SWEEPS = QUICK_MAX_SWEEPS if QUICK else FULL_MAX_SWEEPS
 THESIS_PHI = {64: 0.553, 125: 0.535, 216: 0.545, 343: 0.564, 1000: 0.555}
 
-result = studies.size_scan(SYSTEMS, BOX, replicas=REPLICAS, seed=SEED,
+result = studies.size_scan(SYSTEMS, BOX, replicas=REPLICAS, seed=SEED, layout="padded",
                            protocols=[dict(kind="pour", window=500, tolerance=2e-4, max_sweeps=MAX_SWEEPS)])
 summary = result.summary
 print(f"{len(SYSTEMS)} systems x {REPLICAS} replicas = {len(result.members)} members, "

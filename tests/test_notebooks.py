@@ -139,3 +139,20 @@ def test_size_scan(tmp_path):
     for row in r["rows"]:
         assert len(row["values"]) == replicas
         assert all(0.45 < v < 0.66 for v in row["values"]), row
+
+
+def test_the_generator_makes_exactly_the_committed_notebooks():
+    """notebooks/make_notebooks.py is where the notebooks are edited: what it builds now is, byte for
+    byte, what is committed (regenerate with ``python3 notebooks/make_notebooks.py``)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_notebooks", os.path.join(NOTEBOOK_DIR, "make_notebooks.py"))
+    generator = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(generator)
+    assert sorted(generator.NOTEBOOKS) == sorted(NOTEBOOKS)
+    for name, cells in generator.NOTEBOOKS.items():
+        with open(os.path.join(NOTEBOOK_DIR, name), encoding="utf-8") as handle:
+            committed = handle.read()
+        built = nbformat.writes(generator.build(cells))
+        assert built.rstrip("\n") == committed.rstrip("\n"), (
+            f"{name} differs from what notebooks/make_notebooks.py builds; run python3 notebooks/make_notebooks.py")
