@@ -278,6 +278,7 @@ def _print_summary(summary: dict) -> None:
     for proto in summary["protocols"]:
         if proto["kind"] == "pour":
             lines.append(f"pour passes         {proto['passes']} (converged: {proto['converged']})")
+            lines += _pour_members(proto)
         elif proto["kind"] == "shake":
             amplitude = proto["amplitude"]
             amplitude = amplitude[0] if isinstance(amplitude, list) and amplitude else amplitude
@@ -306,7 +307,77 @@ def _print_summary(summary: dict) -> None:
     rate = summary.get("trial_moves_per_second")
     if rate:
         lines.append(f"trial moves / s     {rate:.3g}")
+    lines += _estimate_lines(summary)
+    for warning in summary.get("warnings") or []:
+        lines.append(f"warning             {warning}")
     print("\n".join(lines))
+
+
+def _pour_members(proto) -> list:
+    """Per member: what stopped the pour and its last window's drift against the tolerance."""
+    if "stopped_by" not in proto or len(proto["passes"]) > 16:
+        return []
+    lines = []
+    tolerance = proto.get("tolerance")
+    for b, (passes, stop) in enumerate(zip(proto["passes"], proto["stopped_by"])):
+        drift = proto["last_window_drift"][b]
+        text = "-" if drift is None else f"{drift:.2g}"
+        if tolerance is not None and drift is not None:
+            text += f" {'<=' if drift <= tolerance else '>'} tolerance {tolerance:g}"
+        verdict = "converged" if stop == "criterion" else f"STOPPED BY THE {stop.upper()}"
+        under = proto["expected_under_read"][b]
+        tail = "" if under is None else f"; phi reads low by ~{under:.2g}"
+        lines.append(f"  member {b:<3d}        {verdict} after {passes} passes (last window drift {text}{tail})")
+    return lines
+
+
+_ESTIMATE_LABELS = {"bulk_packing_fraction": "bulk phi", "plane_growth_packing_fraction": "plane growth phi",
+                    "coordination_1.05d": "contacts (1.05 d)", "mean_height": "mean height",
+                    "sampled_mean_height": "mean height", "sampled_potential_energy": "potential energy",
+                    "sampled_contact_density": "contact density", "sampled_compressibility_factor": "Z = bP/rho"}
+
+
+def _estimate_lines(summary) -> list:
+    """Each estimate with its error and method, the cost and what halving the errors costs."""
+    block = summary.get("estimates")
+    if not block:
+        return []
+    lines = ["estimates           value +- standard error (method, n)"]
+    undefined, projection = [], None
+    for name, est in block["quantities"].items():
+        label = _ESTIMATE_LABELS.get(name, name)
+        if est.get("value") is None:
+            lines.append(f"  {label:<18s}-  ({est.get('stderr_note') or est.get('note')})")
+            continue
+        if est.get("stderr") is None:
+            lines.append(f"  {label:<18s}{est['value']:.5g}  (no error bar)")
+            undefined.append(est.get("stderr_note") or "")
+            continue
+        extra = f"n = {est['n']}"
+        if est["method"] == "autocorrelation":
+            extra = (f"{est['n']} samples, tau_int {est['tau_int']:.3g}, "
+                     f"{est['effective_samples']:.0f} effective")
+        elif est.get("ci95") is not None:
+            extra += f"; 95 % CI +- {est['ci95']:.2g}"
+        ref = est.get("reference")
+        if ref is not None:
+            extra += f"; sum rule {ref:.5g}"
+        lines.append(f"  {label:<18s}{est['value']:.5g} +- {est['stderr']:.2g}  ({est['method']}, {extra})")
+        if est.get("note"):
+            lines.append(f"  {'':<18s}note: {est['note']}")
+        projection = projection or est.get("to_halve_the_error")
+    for note in dict.fromkeys(undefined):
+        lines.append(f"error bars          {note}")
+    cost = summary.get("cost") or {}
+    per = cost.get("seconds_per_member_sweep")
+    if per is not None:
+        lines.append(f"cost                {per * 1e6:.3g} us per member-sweep after compilation (first chunks, "
+                     f"which compile: {cost['first_chunks_s']:.2f} s)")
+    if projection is not None:
+        others = ", ".join(f"{k} ~{v:.1f} s" for k, v in projection["options"].items())
+        lines.append(f"to halve the errors {projection['option']}: ~{projection['predicted_wall_s']:.1f} s "
+                     f"({others}; {projection['why']})")
+    return lines
 
 
 # The settling flags and the protocol keys they set (the shared check names keys by these flags).

@@ -216,6 +216,7 @@ def _run_protocol(kind, ens, options, *, progress, resume, on_chunk):
         ens = res.run.ensemble
         result = dict(kind="pour", passes=res.passes.tolist(), converged=res.converged.tolist(),
                       sweeps=res.sweeps)
+        result.update(_pour_convergence(ens, res, opts))
         return ens, result, [], None
     if kind == "shake":
         res = protocols_lib.shake(ens, progress=progress, resume=resume, on_chunk=on_chunk, **opts)
@@ -249,6 +250,42 @@ def _run_protocol(kind, ens, options, *, progress, resume, on_chunk):
     raise ValueError(f"protocol kind: unsupported {kind!r}")  # pragma: no cover
 
 
+def _pour_convergence(ens, res, opts) -> dict:
+    """The pour result's convergence report: per member the last window's drift against the
+    tolerance, what stopped it, and for a member the pass cap stopped, the expected under-read
+    of its packing fraction (:func:`hsjax.estimates.pour_convergence`)."""
+    from . import estimates
+    from .config import POUR_DEFAULTS
+
+    settings = dict(POUR_DEFAULTS, **{k: v for k, v in opts.items() if k in POUR_DEFAULTS})
+    tolerance = None if settings["criterion"] == "passes" else float(settings["tolerance"])
+
+    def plain(values):
+        return [None if not np.isfinite(v) else float(v) for v in np.asarray(values, np.float64)]
+
+    out = dict(criterion=settings["criterion"], window=[int(w) for w in res.window],
+               tolerance=tolerance, max_sweeps=int(settings["max_sweeps"]),
+               last_window_drift=plain(res.last_window_drift),
+               previous_window_drift=plain(res.previous_window_drift))
+    out["last_window_drift_unit"] = ("drop of the potential-energy block mean per sphere between the last two "
+                                     "windows [m_ref g d_ref] (a mean centre drop in d_ref at unit gravity), "
+                                     "as the plateau criterion compares with tolerance")
+    if any(v is None for v in out["last_window_drift"]):
+        out["last_window_drift_note"] = "null: the member ran fewer than two complete windows"
+    scene = ens.scene
+    bulk = bulk_summary(scene, np.asarray(ens.state.positions), np.asarray(ens.state.active), np.asarray(ens.diameters))
+    gravity = float(np.mean(protocols_lib._gravity(ens)))
+    report = estimates.pour_convergence(dict(out, passes=res.passes.tolist(), converged=res.converged.tolist(),
+                                             reference_diameter=float(scene.reference_diameter)),
+                                        bulk["mean_height"], bulk.get("bulk_packing_fraction"), gravity)
+    out.update(stopped_by=report["stopped_by"], expected_under_read=report["expected_under_read"],
+               warnings=report["warnings"], under_read_rule=report["under_read_rule"])
+    if any(v is None for v in report["expected_under_read"]):
+        out["expected_under_read_note"] = ("null: the criterion stopped the member (no under-read expected), or "
+                                           "its drift or packing fraction is undefined")
+    return out
+
+
 def _trace_every(protocol, trace_every):
     if protocol.kind == "sample":
         return int(protocol.options.get("every", 100))
@@ -278,6 +315,8 @@ class _Job:
         self.samples = None
         self.done = 0  # sweeps recorded in the trace (all protocols)
         self.wall, self.trials = 0.0, 0
+        self.timings: list = []  # per protocol: seconds and sweeps of its chunks (first chunks apart)
+        self._first_chunk = True  # the next chunk is the first since a (re)start: it compiles
         self.since_save = 0
         self.saved_at = None  # (index, done) of the last checkpoint
         self.checkpointer = None
@@ -297,7 +336,7 @@ class _Job:
                     samples=None if self.samples is None else list(self.samples))
         meta = dict(hsjax_version=__version__, fingerprint=recipe_fingerprint(self.recipe), recipe=self.recipe,
                     ensemble=ens_meta, protocol=self.index, results=self.results, done=self.done,
-                    wall=self.wall, trials=self.trials, init_seconds=self.init_seconds,
+                    wall=self.wall, trials=self.trials, init_seconds=self.init_seconds, timings=self.timings,
                     checkpoint_every=self.checkpoint_every, trace_every=self.trace_every,
                     frame_labels=[[int(f[1]), f[2]] for f in self.frames])
         return tree, meta
@@ -333,6 +372,7 @@ class _Job:
         self.samples = None if samples is None else (np.asarray(samples[0]), np.asarray(samples[1]))
         self.done, self.wall, self.trials = int(meta["done"]), float(meta["wall"]), int(meta["trials"])
         self.init_seconds = float(meta.get("init_seconds", 0.0))
+        self.timings = [dict(t) for t in meta.get("timings", [])]
         self.saved_at = (self.index, self.done, self.position is None)
 
     # -- running
@@ -343,6 +383,7 @@ class _Job:
         self.position = position
         self.recorder.feed(infos)
         sweeps = int(infos["accepted"].shape[0])
+        self._time_chunk(now - self._tick, sweeps)
         self.done += sweeps
         self.trials += int(infos["attempted"].sum())
         self.since_save += sweeps
@@ -355,6 +396,21 @@ class _Job:
             self.chunk_hook(self)
         self._tick = time.perf_counter()
 
+    def _time_chunk(self, seconds, sweeps):
+        """Book a chunk's seconds and sweeps to the current protocol; the first chunk after a
+        (re)start includes the compilation and is kept apart (``first_seconds``)."""
+        while len(self.timings) <= self.index:
+            kind = self.protocols[len(self.timings)].kind
+            self.timings.append(dict(kind=kind, seconds=0.0, sweeps=0, first_seconds=0.0, first_sweeps=0, chunks=0))
+        entry = self.timings[self.index]
+        entry["seconds"] += seconds
+        entry["sweeps"] += sweeps
+        entry["chunks"] += 1
+        if self._first_chunk:
+            entry["first_seconds"] += seconds
+            entry["first_sweeps"] += sweeps
+            self._first_chunk = False
+
     def run(self) -> dict:
         try:
             while self.index < len(self.protocols):
@@ -363,6 +419,7 @@ class _Job:
                 if resume_position is None:
                     self.recorder.begin(self.index, _trace_every(protocol, self.trace_every), self.done)
                 self._tick = time.perf_counter()
+                self._first_chunk = True
                 ens, result, frames, extra = _run_protocol(
                     protocol.kind, self.ens, protocol.options, progress=self.progress,
                     resume=resume_position, on_chunk=self._on_chunk)
@@ -392,6 +449,30 @@ class _Job:
         return summary
 
     # -- outputs
+    def _add_estimates(self, summary, scene, final, member_d, active):
+        """``cost``, ``estimates`` and ``warnings`` of the summary (reporting only)."""
+        from . import estimates
+
+        while len(self.timings) < len(self.protocols):  # a protocol that ran no chunk
+            self.timings.append(dict(kind=self.protocols[len(self.timings)].kind, seconds=0.0, sweeps=0,
+                                     first_seconds=0.0, first_sweeps=0, chunks=0))
+        cost = estimates.cost_model(self.timings, self.ens.size)
+        series = None
+        if self.samples is not None and self.protocols[-1].kind == "sample":
+            t0 = time.perf_counter()
+            series = estimates.sample_series(scene, self.samples[0], member_d, active, np.asarray(self.ens.weights))
+            cost["series_seconds"] = time.perf_counter() - t0
+        summary["cost"] = cost
+        summary["estimates"] = estimates.run_estimates(scene, final, member_d, active, self.results, cost,
+                                                       series=series, bulk=summary.get("bulk_packing_fraction"),
+                                                       sampled_sweeps=int(self.protocols[-1].options.get("sweeps", 1000))
+                                                       if series else 0)
+        warnings = [w for r in self.results for w in r.get("warnings", [])]
+        for name, entry in summary["estimates"]["quantities"].items():
+            if entry.get("note") and entry.get("method") == "autocorrelation":
+                warnings.append(f"{name}: {entry['note']}")
+        summary["warnings"] = warnings
+
     def finish(self) -> dict:
         from . import trajectory
 
@@ -420,6 +501,7 @@ class _Job:
                          jax_backend=jax.default_backend(), cpu_count=os.cpu_count()),
         )
         summary.update(bulk_summary(scene, final, active, member_d if padded else None))
+        self._add_estimates(summary, scene, final, member_d, active)
         from . import studies
 
         study = self.recipe.get("study")

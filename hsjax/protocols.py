@@ -319,12 +319,67 @@ class PourResult:
         passes: (B,) passes each member ran until it converged (or the cap).
         converged: (B,) whether the criterion (not the cap) ended the member's pour.
         sweeps: sweeps the pour ran in total (including a resumed part).
+        last_window_drift: (B,) the drop of the potential-energy block mean per sphere from the
+            member's second-last to its last complete window of ``window`` of its own passes, in
+            the tolerance's units (``m_ref g d_ref`` per sphere: a mean centre drop in ``d_ref``
+            at unit gravity); NaN where the member ran fewer than two windows. It is what the
+            plateau criterion compared with the tolerance (recomputed on the host in float64).
+        previous_window_drift: (B,) the same one window earlier (NaN where undefined): the ratio
+            of the two says how fast the drift was still falling.
+        window: (B,) the window used [sweeps].
     """
 
     run: run_lib.RunResult
     passes: np.ndarray
     converged: np.ndarray
     sweeps: int = 0
+    last_window_drift: Optional[np.ndarray] = None
+    previous_window_drift: Optional[np.ndarray] = None
+    window: Optional[np.ndarray] = None
+
+
+class _WindowMeans:
+    """Host-side record of each member's last three window means of the potential energy.
+
+    Only for reporting: it reads the per-sweep energies the scan already returns and changes
+    nothing the sampler computes. Member b runs its passes 0 .. passes_b - 1 contiguously from
+    the start of the pour, so its windows are blocks of ``window_b`` of those passes, exactly the
+    blocks of the in-scan plateau criterion. Its state travels in the pour's resume position, so
+    a resumed pour reports the same drift as an uninterrupted one.
+    """
+
+    def __init__(self, batch, window, state=None):
+        self.window = np.broadcast_to(np.asarray(window, np.int64), (batch,)).copy()
+        if state is None:
+            self.sum = np.zeros(batch)
+            self.count = np.zeros(batch, np.int64)
+            self.last = np.full((3, batch), np.nan)  # oldest first
+        else:
+            self.sum = np.asarray(state["sum"], np.float64).copy()
+            self.count = np.asarray(state["count"], np.int64).copy()
+            self.last = np.asarray(state["last"], np.float64).copy()
+
+    def feed(self, energies, done, passes):
+        """``energies`` (L, B) of the chunk that ended at sweep ``done``; ``passes`` (B,) after it."""
+        energies = np.asarray(energies, np.float64)
+        length = energies.shape[0]
+        first = done - length
+        for b in range(energies.shape[1]):
+            stop = int(passes[b]) - first  # this member's running sweeps in the chunk: [0, stop)
+            for value in energies[: max(0, min(stop, length)), b]:
+                self.sum[b] += value
+                self.count[b] += 1
+                if self.count[b] == self.window[b]:
+                    self.last[:, b] = (self.last[1, b], self.last[2, b], self.sum[b] / self.count[b])
+                    self.sum[b], self.count[b] = 0.0, 0
+
+    def state(self) -> dict:
+        return dict(sum=self.sum.copy(), count=self.count.copy(), last=self.last.copy())
+
+    def drifts(self, num_spheres):
+        """``(last, previous)`` (B,) drops per sphere between consecutive windows (NaN: undefined)."""
+        n = np.maximum(np.asarray(num_spheres, np.float64), 1.0)
+        return (self.last[1] - self.last[2]) / n, (self.last[0] - self.last[1]) / n
 
 
 def pour(ens: run_lib.Ensemble, *, criterion=POUR_DEFAULTS["criterion"], window=POUR_DEFAULTS["window"],
@@ -369,12 +424,14 @@ def pour(ens: run_lib.Ensemble, *, criterion=POUR_DEFAULTS["criterion"], window=
     if chunk is None:
         chunk = _default_chunk(criterion, window, max_sweeps)
     cap = int(np.max(max_sweeps))
+    means = _WindowMeans(batch, window, None if resume is None else resume.get("windows"))
 
     def hook(e, done, infos, m):
+        means.feed(infos["potential_energy"], int(done), np.asarray(m.passes))
         if callback is not None:
             callback(e, done, infos, m)
         if on_chunk is not None:
-            on_chunk(e, infos, dict(sweep=int(done), monitor=_numpy_tree(m)))
+            on_chunk(e, infos, dict(sweep=int(done), monitor=_numpy_tree(m), windows=means.state()))
 
     result = run_lib.run_sweeps(
         ens, cap, chunk=int(chunk), start=start, monitor=monitor, monitor_state=mstate,
@@ -385,7 +442,9 @@ def pour(ens: run_lib.Ensemble, *, criterion=POUR_DEFAULTS["criterion"], window=
     converged = np.asarray(m.converged) & (passes < np.asarray(m.max_sweeps))
     if criterion == "passes":
         converged = np.zeros_like(converged)
-    return PourResult(run=result, passes=passes, converged=converged, sweeps=start + result.sweeps)
+    last, previous = means.drifts(_active_counts(result.ensemble))
+    return PourResult(run=result, passes=passes, converged=converged, sweeps=start + result.sweeps,
+                      last_window_drift=last, previous_window_drift=previous, window=means.window)
 
 
 # ----------------------------------------------------------------------------- shake

@@ -646,7 +646,8 @@ def _run_grouped(systems, settings, specs, recipe, folder, *, progress, checkpoi
 
 # per-member lists in a job summary's protocol results (concatenated in member order when merged)
 _MEMBER_FIELDS = {"passes", "converged", "amplitude", "stalled", "initial_bulk_packing_fraction",
-                  "schedule_of_member", "final_temperature", "energy", "lifted_energy", "bulk_packing_fraction"}
+                  "schedule_of_member", "final_temperature", "energy", "lifted_energy", "bulk_packing_fraction",
+                  "window", "last_window_drift", "previous_window_drift", "stopped_by", "expected_under_read"}
 
 
 def _merge_results(results, sizes):
