@@ -8,6 +8,8 @@
     hsjax run SCENE.toml --out DIR        run any scene file (see hsjax.config)
     hsjax run --resume DIR                continue a checkpointed run (any of the above)
     hsjax analyze DIR                     analyse a run folder (see hsjax.analysis)
+    hsjax plan SCENE.toml --target-error E [--budget SECONDS]
+                                          a timed pilot, then the cheapest settings for that error
 
 Every input error is reported as one line ``hsjax: error: ...`` naming the parameter and its valid
 range, with exit status 2, before anything is compiled; no traceback from inside JAX reaches the
@@ -246,6 +248,22 @@ def build_parser() -> argparse.ArgumentParser:
     _add_overwrite(run)
     run.add_argument("--json", action="store_true", help="print the summary as JSON")
     run.add_argument("--no-progress", action="store_true")
+
+    plan = sub.add_parser("plan", help="run a short timed pilot of a scene file and print the cheapest "
+                          "settings (replicas, sweeps, tolerance) that meet --target-error or fit --budget")
+    plan.add_argument("scene", help="scene file (TOML) whose last sample protocol (or final pour) is planned")
+    plan.add_argument("--target-error", type=_positive_float("--target-error"), default=None,
+                      help="the standard error wanted, in the units of the quantity")
+    plan.add_argument("--budget", type=_positive_float("--budget"), default=None,
+                      help="wall seconds available (after compilation)")
+    plan.add_argument("--pilot-sweeps", type=_count("--pilot-sweeps", low=10), default=400,
+                      help="sweeps of the pilot's sample protocol (default 400; at least 20 samples)")
+    plan.add_argument("--pilot-replicas", type=_count("--pilot-replicas", low=2), default=4,
+                      help="members of the pilot (default 4)")
+    plan.add_argument("--quantity", default=None, help="the estimate to plan for (default the protocol's "
+                      "main one: Z, the floor contact density, or the bulk packing fraction)")
+    plan.add_argument("--json", action="store_true", help="print the plan as JSON")
+    plan.add_argument("--no-progress", action="store_true")
 
     try:
         from .analysis.report import add_analyze_command
@@ -591,6 +609,17 @@ def _run_file(args) -> dict:
                    overwrite=args.overwrite)
 
 
+def _run_plan(args) -> dict:
+    from .config import load_scene_file
+    from .estimates import PlanError, plan
+
+    if args.target_error is None and args.budget is None:
+        raise PlanError("plan: give --target-error E, --budget SECONDS, or both")
+    spec = load_scene_file(args.scene)
+    return plan(spec, args.target_error, args.budget, pilot_sweeps=args.pilot_sweeps,
+                pilot_replicas=args.pilot_replicas, quantity=args.quantity, progress=not args.no_progress)
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -614,6 +643,17 @@ def main(argv=None) -> int:
             summary = _run_scan(args)
         elif args.command == "run":
             summary = _run_file(args)
+        elif args.command == "plan":
+            result = _run_plan(args)
+            if args.json:
+                from .io import dumps
+
+                print(dumps(result, indent=2))
+            else:
+                from .estimates import format_plan
+
+                print(format_plan(result))
+            return 0
         else:
             return int(args.func(args) or 0)
     except (SceneError, ConfigError, InsertionError, OutputError, ValueError) as exc:

@@ -248,7 +248,8 @@ def contact_value_g(pair_counts, edges, snapshots, n, volume, fit_max=1.08, degr
 
 
 CONTACT_BIN = 0.005  # [d] bins of the contact extrapolations
-CONTACT_FIT = 0.05  # [d] fit range above contact (wall) or above r = d (pairs: 1.05 d)
+CONTACT_FIT = 0.05  # [d] fit range above contact with the floor
+PAIR_FIT_MAX = 1.08  # [d] fit range of g(r) above r = d (the bulk-pressure test's, against Hansen-Goos)
 
 
 def sample_series(scene, samples, diameters, active, weights=None) -> dict:
@@ -303,7 +304,7 @@ def sample_series(scene, samples, diameters, active, weights=None) -> dict:
         from scipy.spatial import cKDTree
 
         side = box / d_ref
-        edges = 1.0 + CONTACT_BIN * np.arange(int(round(2 * CONTACT_FIT / CONTACT_BIN)) + 1)
+        edges = 1.0 + CONTACT_BIN * np.arange(int(round((PAIR_FIT_MAX - 1.0) / CONTACT_BIN)) + 1)
         n = int(act[0].sum())
         volume = float(np.prod(side))
         eta = math.pi / 6.0 * n / volume
@@ -316,7 +317,7 @@ def sample_series(scene, samples, diameters, active, weights=None) -> dict:
                 dr = p[pairs[:, 0]] - p[pairs[:, 1]]
                 dr -= side * np.round(dr / side)
                 hist = np.histogram(np.sqrt(np.sum(dr * dr, axis=1)), edges)[0]
-                g, _ = contact_value_g(hist, edges, 1, n, volume, fit_max=1.0 + CONTACT_FIT)
+                g, _ = contact_value_g(hist, edges, 1, n, volume, fit_max=PAIR_FIT_MAX)
                 values[b, s] = 1.0 + 4.0 * eta * g
         out["compressibility_factor"] = (values, "Z = beta P / rho = 1 + 4 eta g(d+)",
                                          dict(packing_fraction=eta))
@@ -736,7 +737,9 @@ def plan(spec, target_error: Optional[float] = None, budget: Optional[float] = N
         row["meets_target"] = None if target_error is None else bool(row["predicted_error"] <= target_error)
         row["fits_budget"] = None if budget is None else bool(row["predicted_wall_s"] <= budget)
         row["recommended"] = False
-    scene_tol_rows = [r for r in rows if r.get("tolerance") in (None, rows[0].get("tolerance"))]
+    # recommended settings have R >= 2: a second member checks the error (replica spread)
+    scene_tol_rows = [r for r in rows if r.get("tolerance") in (None, rows[0].get("tolerance"))
+                      and r["replicas"] >= 2]
     candidates = [r for r in scene_tol_rows if r["meets_target"] is not False and r["fits_budget"] is not False]
     if candidates:
         best = (min(candidates, key=lambda r: r["predicted_wall_s"]) if target_error is not None
