@@ -8,6 +8,8 @@
     hsjax run SCENE.toml --out DIR        run any scene file (see hsjax.config)
     hsjax run --resume DIR                continue a checkpointed run (any of the above)
     hsjax analyze DIR                     analyse a run folder (see hsjax.analysis)
+    hsjax plan SCENE.toml --target-error E [--budget SECONDS]
+                                          a timed pilot, then the cheapest settings for that error
 
 Every input error is reported as one line ``hsjax: error: ...`` naming the parameter and its valid
 range, with exit status 2, before anything is compiled; no traceback from inside JAX reaches the
@@ -247,6 +249,22 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--json", action="store_true", help="print the summary as JSON")
     run.add_argument("--no-progress", action="store_true")
 
+    plan = sub.add_parser("plan", help="run a short timed pilot of a scene file and print the cheapest "
+                          "settings (replicas, sweeps, tolerance) that meet --target-error or fit --budget")
+    plan.add_argument("scene", help="scene file (TOML) whose last sample protocol (or final pour) is planned")
+    plan.add_argument("--target-error", type=_positive_float("--target-error"), default=None,
+                      help="the standard error wanted, in the units of the quantity")
+    plan.add_argument("--budget", type=_positive_float("--budget"), default=None,
+                      help="wall seconds available (after compilation)")
+    plan.add_argument("--pilot-sweeps", type=_count("--pilot-sweeps", low=10), default=400,
+                      help="sweeps of the pilot's sample protocol (default 400; at least 20 samples)")
+    plan.add_argument("--pilot-replicas", type=_count("--pilot-replicas", low=2), default=4,
+                      help="members of the pilot (default 4)")
+    plan.add_argument("--quantity", default=None, help="the estimate to plan for (default the protocol's "
+                      "main one: Z, the floor contact density, or the bulk packing fraction)")
+    plan.add_argument("--json", action="store_true", help="print the plan as JSON")
+    plan.add_argument("--no-progress", action="store_true")
+
     try:
         from .analysis.report import add_analyze_command
     except ImportError:  # pragma: no cover - analysis extras missing
@@ -278,6 +296,7 @@ def _print_summary(summary: dict) -> None:
     for proto in summary["protocols"]:
         if proto["kind"] == "pour":
             lines.append(f"pour passes         {proto['passes']} (converged: {proto['converged']})")
+            lines += _pour_members(proto)
         elif proto["kind"] == "shake":
             amplitude = proto["amplitude"]
             amplitude = amplitude[0] if isinstance(amplitude, list) and amplitude else amplitude
@@ -306,7 +325,77 @@ def _print_summary(summary: dict) -> None:
     rate = summary.get("trial_moves_per_second")
     if rate:
         lines.append(f"trial moves / s     {rate:.3g}")
+    lines += _estimate_lines(summary)
+    for warning in summary.get("warnings") or []:
+        lines.append(f"warning             {warning}")
     print("\n".join(lines))
+
+
+def _pour_members(proto) -> list:
+    """Per member: what stopped the pour and its last window's drift against the tolerance."""
+    if "stopped_by" not in proto or len(proto["passes"]) > 16:
+        return []
+    lines = []
+    tolerance = proto.get("tolerance")
+    for b, (passes, stop) in enumerate(zip(proto["passes"], proto["stopped_by"])):
+        drift = proto["last_window_drift"][b]
+        text = "-" if drift is None else f"{drift:.2g}"
+        if tolerance is not None and drift is not None:
+            text += f" {'<=' if drift <= tolerance else '>'} tolerance {tolerance:g}"
+        verdict = "converged" if stop == "criterion" else f"STOPPED BY THE {stop.upper()}"
+        under = proto["expected_under_read"][b]
+        tail = "" if under is None else f"; phi reads low by ~{under:.2g}"
+        lines.append(f"  member {b:<3d}        {verdict} after {passes} passes (last window drift {text}{tail})")
+    return lines
+
+
+_ESTIMATE_LABELS = {"bulk_packing_fraction": "bulk phi", "plane_growth_packing_fraction": "plane growth phi",
+                    "coordination_1.05d": "contacts (1.05 d)", "mean_height": "mean height",
+                    "sampled_mean_height": "mean height", "sampled_potential_energy": "potential energy",
+                    "sampled_contact_density": "contact density", "sampled_compressibility_factor": "Z = bP/rho"}
+
+
+def _estimate_lines(summary) -> list:
+    """Each estimate with its error and method, the cost and what halving the errors costs."""
+    block = summary.get("estimates")
+    if not block:
+        return []
+    lines = ["estimates           value +- standard error (method, n)"]
+    undefined, projection = [], None
+    for name, est in block["quantities"].items():
+        label = _ESTIMATE_LABELS.get(name, name)
+        if est.get("value") is None:
+            lines.append(f"  {label:<18s}-  ({est.get('stderr_note') or est.get('note')})")
+            continue
+        if est.get("stderr") is None:
+            lines.append(f"  {label:<18s}{est['value']:.5g}  (no error bar)")
+            undefined.append(est.get("stderr_note") or "")
+            continue
+        extra = f"n = {est['n']}"
+        if est["method"] == "autocorrelation":
+            extra = (f"{est['n']} samples, tau_int {est['tau_int']:.3g}, "
+                     f"{est['effective_samples']:.0f} effective")
+        elif est.get("ci95") is not None:
+            extra += f"; 95 % CI +- {est['ci95']:.2g}"
+        ref = est.get("reference")
+        if ref is not None:
+            extra += f"; sum rule {ref:.5g}"
+        lines.append(f"  {label:<18s}{est['value']:.5g} +- {est['stderr']:.2g}  ({est['method']}, {extra})")
+        if est.get("note"):
+            lines.append(f"  {'':<18s}note: {est['note']}")
+        projection = projection or est.get("to_halve_the_error")
+    for note in dict.fromkeys(undefined):
+        lines.append(f"error bars          {note}")
+    cost = summary.get("cost") or {}
+    per = cost.get("seconds_per_member_sweep")
+    if per is not None:
+        lines.append(f"cost                {per * 1e6:.3g} us per member-sweep after compilation (first chunks, "
+                     f"which compile: {cost['first_chunks_s']:.2f} s)")
+    if projection is not None:
+        others = ", ".join(f"{k} ~{v:.1f} s" for k, v in projection["options"].items())
+        lines.append(f"to halve the errors {projection['option']}: ~{projection['predicted_wall_s']:.1f} s "
+                     f"({others}; {projection['why']})")
+    return lines
 
 
 # The settling flags and the protocol keys they set (the shared check names keys by these flags).
@@ -531,6 +620,17 @@ def _run_file(args) -> dict:
                    trace_every=trace_every, checkpoint_every=checkpoint_every, overwrite=args.overwrite)
 
 
+def _run_plan(args) -> dict:
+    from .config import load_scene_file
+    from .estimates import PlanError, plan
+
+    if args.target_error is None and args.budget is None:
+        raise PlanError("plan: give --target-error E, --budget SECONDS, or both")
+    spec = load_scene_file(args.scene)
+    return plan(spec, args.target_error, args.budget, pilot_sweeps=args.pilot_sweeps,
+                pilot_replicas=args.pilot_replicas, quantity=args.quantity, progress=not args.no_progress)
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -554,6 +654,17 @@ def main(argv=None) -> int:
             summary = _run_scan(args)
         elif args.command == "run":
             summary = _run_file(args)
+        elif args.command == "plan":
+            result = _run_plan(args)
+            if args.json:
+                from .io import dumps
+
+                print(dumps(result, indent=2))
+            else:
+                from .estimates import format_plan
+
+                print(format_plan(result))
+            return 0
         else:
             return int(args.func(args) or 0)
     except (SceneError, ConfigError, InsertionError, OutputError, ValueError) as exc:
