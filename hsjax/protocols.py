@@ -51,15 +51,15 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Callable, NamedTuple, Optional, Sequence
+from typing import NamedTuple, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import run as run_lib
-from .config import POUR_DEFAULTS
 from . import schedules as schedules_lib
+from .config import POUR_DEFAULTS
 
 __all__ = [
     "PourResult",
@@ -596,11 +596,14 @@ def shake(ens: run_lib.Ensemble, *, amplitude=None, cycles: int = 10, passes: Op
         shaken = ~stalled
         lift_now = np.where(shaken, amplitude, 0.0)
 
-        def table_fn(first, length, lift_now=lift_now, frozen=stalled.copy()):
+        # bound now (defaults): the frozen mask is copied, as the loop goes on changing `stalled`;
+        # `ens` is this cycle's, as run_sweeps calls table_fn before the loop moves on
+        def table_fn(first, length, lift_now=lift_now, frozen=stalled.copy()):  # noqa: B008
             lift = np.zeros((length, batch))
             if first == 0:
                 lift[0] = lift_now
-            return run_lib.member_table(ens, length, lift=lift, frozen=np.broadcast_to(frozen, (length, batch)))
+            return run_lib.member_table(ens, length, lift=lift,  # noqa: B023
+                                        frozen=np.broadcast_to(frozen, (length, batch)))
 
         def hook(e, done, infos, m, c=cycle, lifted=lifted_energy):
             if callback is not None:

@@ -24,7 +24,7 @@ column numbers the diameter classes. ASE reads it with ``ase.io.read(path, index
 from __future__ import annotations
 
 import os
-from typing import Optional, Sequence
+from typing import Sequence
 
 import numpy as np
 

@@ -1,6 +1,5 @@
 """Shared fixtures. Float64 reference checks enable x64 locally (``x64`` fixture)."""
 
-import contextlib
 
 import jax
 import numpy as np

@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hsjax import initial, metropolis as mp, run
+from hsjax import initial, run
+from hsjax import metropolis as mp
 from hsjax.scene import Scene, thesis_scene
 from hsjax.state import default_params
 
@@ -64,8 +65,9 @@ def test_changing_traced_values_does_not_recompile():
     run.run_sweeps(ens, 5, chunk=5)
     before = run.TRACE_COUNTER["chunk"]
     for t_star, delta, g in [(0.0, 0.05, 1.0), (0.0, 0.03, 2.0), (0.0, 0.01, 0.5)]:
-        table_fn = lambda start, length: run.params_table(scene, 1, length, temperature=t_star,  # noqa: E731
-                                                          max_move=delta, gravity_strength=g)
+        # called within this iteration: the loop variables are the ones meant
+        table_fn = lambda start, length: run.params_table(scene, 1, length, temperature=t_star,  # noqa: E731, B023
+                                                          max_move=delta, gravity_strength=g)  # noqa: B023
         run.run_sweeps(ens, 5, chunk=5, table_fn=table_fn)
     # a new scene with other leaf values (same statics and shapes) reuses the compiled chunk too
     other = scene.replace(max_move=0.04, neighbour_skin=scene.neighbour_skin)
@@ -80,5 +82,5 @@ def test_thermal_values_do_not_recompile():
     before = run.TRACE_COUNTER["chunk"]
     for t_star in (0.5, 1e-6, 0.0, 1e3):
         run.run_sweeps(ens, 5, chunk=5,
-                       table_fn=lambda s, l: run.params_table(scene, 1, l, temperature=t_star))  # noqa: E741
+                       table_fn=lambda s, l: run.params_table(scene, 1, l, temperature=t_star))  # noqa: E741, B023
     assert run.TRACE_COUNTER["chunk"] == before

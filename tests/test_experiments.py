@@ -33,14 +33,14 @@ import numpy as np
 import pytest
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
-sys.path.insert(0, str(EXPERIMENTS))
+sys.path.insert(0, str(EXPERIMENTS))  # the experiment scripts are modules of that folder
 
-import make_report
-import thesis_anneal
-import thesis_common as tc
-import thesis_pour
-import thesis_shake
-import thesis_sizes
+import make_report  # noqa: E402
+import thesis_anneal  # noqa: E402
+import thesis_common as tc  # noqa: E402
+import thesis_pour  # noqa: E402
+import thesis_shake  # noqa: E402
+import thesis_sizes  # noqa: E402
 
 # A small bed: 250 spheres of d = 0.3 on a 1.8 x 1.8 floor (L = 6 d), about 6.5 d deep.
 TINY = ["--n", "250", "--floor", "1.8", "--replicas", "2", "--seed", "3"]

@@ -76,7 +76,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hsjax import initial, metropolis as mp, neighbours as nbr_lib, rng as rng_lib, run, space
+from hsjax import initial, run, space
+from hsjax import metropolis as mp
+from hsjax import rng as rng_lib
 from hsjax.scene import Scene
 
 U32 = 2.0**-24

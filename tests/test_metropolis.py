@@ -3,10 +3,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hsjax import initial, metropolis as mp, rng as rng_lib, run
+from hsjax import initial, run
+from hsjax import metropolis as mp
+from hsjax import rng as rng_lib
 from hsjax.scene import Scene, thesis_scene
 from hsjax.state import default_params
-
 
 # Tests share a few scene configurations (same statics, shapes, ensemble sizes and chunk length)
 # so that the compiled chunk is reused: compilation, not sampling, dominates their time.

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from hsjax import initial, neighbours, protocols, run
+from hsjax import initial, protocols, run
 from hsjax.scene import thesis_scene
 
 
@@ -12,7 +12,6 @@ def test_forced_overflow_reallocates_and_gives_identical_physics():
     reference = run.run_sweeps(ample, 40, chunk=10)
     tight = run.make_ensemble(scene, start, seed=2)
     small = tight.spec._replace(capacity=4)
-    import jax
 
     from hsjax import metropolis as mp
 
