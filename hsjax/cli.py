@@ -355,6 +355,18 @@ _ESTIMATE_LABELS = {"bulk_packing_fraction": "bulk phi", "plane_growth_packing_f
                     "sampled_contact_density": "contact density", "sampled_compressibility_factor": "Z = bP/rho"}
 
 
+def _ranges(members) -> str:
+    """``[0, 1, 2, 5]`` as ``0-2, 5``."""
+    out, start = [], None
+    for i, m in enumerate(members):
+        if start is None:
+            start = m
+        if i + 1 == len(members) or members[i + 1] != m + 1:
+            out.append(f"{start}" if start == m else f"{start}-{m}")
+            start = None
+    return ", ".join(out)
+
+
 def _estimate_lines(summary) -> list:
     """Each estimate with its error and method, the cost and what halving the errors costs."""
     block = summary.get("estimates")
@@ -362,7 +374,14 @@ def _estimate_lines(summary) -> list:
         return []
     lines = ["estimates           value +- standard error (method, n)"]
     undefined, projection = [], None
-    for name, est in block["quantities"].items():
+    groups = block.get("by_group")
+    entries = [(None, name, est) for name, est in block["quantities"].items()] if groups is None else [
+        (group, name, est) for group in groups for name, est in group["quantities"].items()]
+    shown = None
+    for group, name, est in entries:
+        if group is not None and group["label"] != shown:  # a study: its estimates per system or schedule
+            shown = group["label"]
+            lines.append(f"  {shown[:60]} (members {_ranges(group['members'])})")
         label = _ESTIMATE_LABELS.get(name, name)
         if est.get("value") is None:
             lines.append(f"  {label:<18s}-  ({est.get('stderr_note') or est.get('note')})")

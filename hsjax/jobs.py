@@ -26,11 +26,9 @@ from typing import Callable, List, Optional
 import jax
 import numpy as np
 
-from . import __version__
+from . import __version__, initial, outputs
 from . import checkpoint as ckpt_lib
-from . import initial
 from . import io as io_lib
-from . import outputs
 from . import protocols as protocols_lib
 from . import rng as rng_lib
 from . import run as run_lib
@@ -60,20 +58,41 @@ def initial_positions(scene, init_spec, key) -> np.ndarray:
 
 
 def bulk_summary(scene, positions, active=None, diameters=None) -> dict:
-    """Bulk packing fraction (3 d above the floor to 2 d below the top) and mean height per member."""
-    from .analysis import bulk_packing_fraction
+    """Bulk packing fraction (3 d above the floor to 2 d below the top) and mean height per member.
+
+    Each member is measured in its own diameter d, over its own spheres, by the rule
+    ``hsjax analyze`` uses (:func:`hsjax.analysis.analysis_regions`): the bulk value is defined
+    where the bulk region leaves at least 1 d of bed; elsewhere it is None, and
+    ``bulk_packing_fraction_note`` says which members and why. A summary and the analysis of
+    the same folder therefore agree.
+    """
+    from .analysis import analysis_regions, bulk_packing_fraction
 
     pos = np.asarray(positions, np.float64)
     diam = np.asarray(scene.diameters if diameters is None else diameters, np.float64)
     act = np.ones(pos.shape[:2], bool) if active is None else np.asarray(active, bool)
     out = dict(mean_height=[float(np.mean(p[a, 2])) for p, a in zip(pos, act)])
     if scene.has_floor:
-        try:
-            bulk = bulk_packing_fraction(pos, diam, np.asarray(scene.box), scene.periodic, act)
-            out["bulk_packing_fraction"] = [float(v) for v in np.atleast_1d(bulk.packing_fraction)]
-        except ValueError as exc:  # bed too thin for a bulk region
-            out["bulk_packing_fraction"] = None
-            out["bulk_packing_fraction_note"] = str(exc)
+        box, member_d = np.asarray(scene.box), np.broadcast_to(diam, pos.shape[:2])
+        values, notes = [], []
+        for b in range(pos.shape[0]):
+            p, d = pos[b][act[b]], member_d[b][act[b]]
+            regions = analysis_regions(p, d, box, scene.periodic)
+            if bool(regions.bulk_fits):
+                bulk = bulk_packing_fraction(p, d, box, scene.periodic,
+                                             z_range=(float(regions.z_lo), float(regions.z_hi)))
+                values.append(float(bulk.packing_fraction))
+            else:
+                unit = float(regions.reference_diameter)
+                values.append(None)
+                notes.append(f"member {b}: bed {float(regions.bed_top) / unit:.3g} d thick, thinner than the "
+                             "3 d + 2 d margins plus 1 d of bulk region")
+        if notes:
+            out["bulk_packing_fraction_note"] = (
+                "undefined (null) where the bed is too thin for the bulk region; " + "; ".join(notes[:4])
+                + (f"; and {len(notes) - 4} more" if len(notes) > 4 else "")
+                + " (hsjax analyze gives a region fitted to the bed)")
+        out["bulk_packing_fraction"] = values if any(v is not None for v in values) else None
     else:
         volume = float(np.prod(np.asarray(scene.box)))
         d = np.broadcast_to(diam, pos.shape[:2])
@@ -463,14 +482,35 @@ class _Job:
             series = estimates.sample_series(scene, self.samples[0], member_d, active, np.asarray(self.ens.weights))
             cost["series_seconds"] = time.perf_counter() - t0
         summary["cost"] = cost
-        summary["estimates"] = estimates.run_estimates(scene, final, member_d, active, self.results, cost,
-                                                       series=series, bulk=summary.get("bulk_packing_fraction"),
-                                                       sampled_sweeps=int(self.protocols[-1].options.get("sweeps", 1000))
-                                                       if series else 0)
+        bulk = summary.get("bulk_packing_fraction")
+        sampled = int(self.protocols[-1].options.get("sweeps", 1000)) if series else 0
+
+        def members_estimates(index):
+            sub = None if series is None else {k: (np.asarray(v)[index], unit, extra)
+                                                for k, (v, unit, extra) in series.items()}
+            return estimates.run_estimates(scene, final[index], member_d[index], active[index], self.results, cost,
+                                           series=sub, bulk=None if bulk is None else [bulk[i] for i in index],
+                                           sampled_sweeps=sampled)
+
+        groups, labels = _member_groups(self.recipe, dict(protocols=self.results), self.ens.size)
+        if groups is not None and len(labels) > 1:
+            # a study's members are different systems or schedules: a mean over all of them would
+            # mix them, so every estimate is per group (and halving every group's error at once
+            # takes 4x replicas of all of them: the projection of the whole run)
+            blocks = [dict(group=g, label=label, members=np.nonzero(groups == g)[0].tolist(),
+                           **members_estimates(np.nonzero(groups == g)[0]))
+                      for g, label in enumerate(labels) if np.any(groups == g)]
+            summary["estimates"] = dict(by_group=blocks, note=f"per group: the members form {len(labels)} "
+                                        "groups (systems or schedules) that a mean over all would mix")
+        else:
+            blocks = [members_estimates(np.arange(self.ens.size))]
+            summary["estimates"] = blocks[0]
         warnings = [w for r in self.results for w in r.get("warnings", [])]
-        for name, entry in summary["estimates"]["quantities"].items():
-            if entry.get("note") and entry.get("method") == "autocorrelation":
-                warnings.append(f"{name}: {entry['note']}")
+        for block in blocks:
+            for name, entry in block["quantities"].items():
+                if entry.get("note") and entry.get("method") == "autocorrelation":
+                    prefix = f"{block['label']}: " if "label" in block else ""
+                    warnings.append(f"{prefix}{name}: {entry['note']}")
         summary["warnings"] = warnings
 
     def finish(self) -> dict:

@@ -56,6 +56,7 @@ import concurrent.futures
 import dataclasses
 import math
 import os
+import re
 import threading
 import time
 import zipfile
@@ -67,7 +68,15 @@ from . import io as io_lib
 from . import rng as rng_lib
 from . import run as run_lib
 from . import schedules as schedules_lib
-from .config import POUR_DEFAULTS, ConfigError, InitSpec, ProtocolSpec, RunSpec, _check_protocol, check_protocols
+from .config import (
+    POUR_DEFAULTS,
+    ConfigError,
+    InitSpec,
+    ProtocolSpec,
+    RunSpec,
+    _check_protocol,
+    check_protocols,
+)
 from .scene import Scene
 
 __all__ = [
@@ -634,6 +643,7 @@ def _run_grouped(systems, settings, specs, recipe, folder, *, progress, checkpoi
     summaries = [o[0] for o in outcomes]
     runs = [o[1] for o in outcomes]
     summary = _merge_summaries(systems, settings, recipe, summaries, wall, workers)
+    _add_system_estimates(summary, systems, job_specs, runs, summaries, specs)
     result = SizeScanResult(
         summary=summary, systems=systems, members=np.asarray(recipe["study"]["members"]),
         table=summary["size_scan"], layout="grouped", samples=[r.samples for r in runs],
@@ -714,6 +724,43 @@ def _merge_summaries(systems, settings, recipe, summaries, wall, workers) -> dic
     return summary
 
 
+def _add_system_estimates(summary, systems, job_specs, runs, summaries, specs):
+    """The merged summary's ``estimates``, per system: each system's members (from all of its
+    jobs) with their errors, as a padded scan's summary gives them; and the jobs' warnings."""
+    from . import estimates
+
+    blocks = []
+    bulk = summary.get("bulk_packing_fraction")
+    for s, (n, d) in enumerate(systems):
+        mine = [j for j, spec in enumerate(job_specs) if spec["system"] == s]
+        if not mine:
+            continue
+        ensembles = [runs[j].ens for j in mine]
+        final = np.concatenate([np.asarray(e.state.positions, np.float64) for e in ensembles])
+        diameters = np.concatenate([np.asarray(e.diameters, np.float64) for e in ensembles])
+        active = np.concatenate([np.asarray(e.state.active) for e in ensembles])
+        members = [m for j in mine for m in job_specs[j]["members"]]
+        series, sampled = None, 0
+        if specs[-1].kind == "sample" and all(runs[j].samples is not None for j in mine):
+            samples = np.concatenate([np.asarray(runs[j].samples[0]) for j in mine])
+            weights = np.concatenate([np.asarray(e.weights) for e in ensembles])
+            series = estimates.sample_series(ensembles[0].scene, samples, diameters, active, weights)
+            sampled = int(specs[-1].options.get("sweeps", 1000))
+        block = estimates.run_estimates(ensembles[0].scene, final, diameters, active, summary["protocols"],
+                                        summaries[mine[0]]["cost"], series=series, sampled_sweeps=sampled,
+                                        bulk=None if bulk is None else [bulk[m] for m in members])
+        blocks.append(dict(group=s, label=f"N = {n}, d = {d:g}", members=members, **block))
+    summary["estimates"] = dict(by_group=blocks, note="per system: a mean over different systems would mix them; "
+                                "each system's cost is that of its (first) job")
+    def global_members(text, members):  # a job's warning names its own members 0..; the scan's numbers
+        return re.sub(r"member\(s\) \[([\d, ]+)\]",
+                      lambda m: "member(s) " + str([members[int(i)] for i in m.group(1).split(",")]), text)
+
+    summary["warnings"] = list(dict.fromkeys(
+        f"N = {systems[spec['system']][0]}: {global_members(w, spec['members'])}"
+        for spec, s in zip(job_specs, summaries) for w in s.get("warnings", [])))
+
+
 def write_size_scan_csv(path, table):
     """``size_scan.csv``: one row per system of a size scan's table."""
     rows = []
@@ -732,9 +779,8 @@ def _write_grouped_outputs(folder, result, runs, specs):
     """Top-level outputs of a grouped scan in the padded layout's format (members padded to N_max
     with an ``active`` mask), so readers of ``final.*`` need not know the layout; staged in the
     scan's :class:`~hsjax.outputs.RunFolder`."""
-    from . import outputs
+    from . import outputs, trajectory
     from . import protocols as protocols_lib
-    from . import trajectory
     from .jobs import _atomic
 
     stage = folder.stage

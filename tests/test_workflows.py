@@ -122,6 +122,9 @@ def test_anneal_two_schedules_then_analyze_per_schedule(tmp_path):
     assert groups["kind"] == "schedule" and [row["members"] for row in groups["rows"]] == [[0, 1], [2, 3]]
     final = outputs.read_final(out / "final.npz")
     assert final["groups"].tolist() == [0, 0, 1, 1] and len(set(final["labels"])) == 2
+    blocks = _strict(out / "summary.json")["estimates"]["by_group"]
+    assert [b["members"] for b in blocks] == [[0, 1], [2, 3]]
+    assert all(b["quantities"]["mean_height"]["n"] == 2 for b in blocks)
 
 
 @pytest.mark.parametrize("layout", ["padded", "grouped"])
@@ -141,6 +144,13 @@ def test_scan_then_analyze_per_system_with_own_diameters(tmp_path, layout):
     assert [(n, round(float(d.max()), 6)) for n, d in frames] == [(12, 0.5), (12, 0.5), (20, 0.4), (20, 0.4)]
     table = (out / "size_scan.csv").read_text().splitlines()
     assert len(table) == 3 and table[1].startswith("12,0.5,")
+    # the summary's error bars are per system, never a mean over different systems
+    blocks = _strict(out / "summary.json")["estimates"]["by_group"]
+    assert [(b["label"], b["members"]) for b in blocks] == [("N = 12, d = 0.5", [0, 1]), ("N = 20, d = 0.4", [2, 3])]
+    for block in blocks:
+        height = block["quantities"]["mean_height"]
+        assert height["n"] == 2 and height["stderr"] is not None and height["method"] == "replicas"
+    assert "N = 12, d = 0.5 (members 0-1)" in text
 
 
 SCAN_FILE = """
