@@ -331,7 +331,7 @@ def sample_series(scene, samples, diameters, active, weights=None) -> dict:
 ACCURACY_TABLE = dict(
     tolerance=((5e-3, -0.0085, 4500), (1e-3, -0.0024, 10200), (3e-4, -0.0015, 15425)),
     pass_cap=(1500, -0.0299),
-    source="experiments/accuracy_vs_time.py --reduced (N = 120 pour, README accuracy table)",
+    source="experiments/accuracy_vs_time.py --reduced (N = 120 pour, docs/accuracy.md table)",
 )
 
 
