@@ -1,7 +1,7 @@
 """Check ``hsjax plan`` against reality: predicted vs measured wall time and error.
 
 For two scenes (a pour, and a sample protocol measuring the bulk pressure Z of hard spheres at
-eta = 0.35 in a periodic box), run :func:`hsjax.estimates.plan` with a target error, then run
+eta = 0.35 in a periodic box), run :func:`hsjax.planning.plan` with a target error, then run
 the recommended settings (with another seed, so that the run is independent of the pilot) and
 compare: the run's wall time after compilation (``cost``: its chunks, first chunk of each
 protocol left out, scaled to all its sweeps) and its standard error, each as a ratio to the
@@ -29,7 +29,7 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from hsjax import estimates, io, jobs  # noqa: E402
+from hsjax import io, jobs, planning  # noqa: E402
 from hsjax.config import InitSpec, ProtocolSpec, RunSpec  # noqa: E402
 from hsjax.scene import Scene, thesis_scene  # noqa: E402
 
@@ -59,12 +59,12 @@ def steady_wall(summary):
 
 def check(name, spec, target, pilot_replicas):
     t0 = time.perf_counter()
-    result = estimates.plan(spec, target_error=target, pilot_replicas=pilot_replicas)
+    result = planning.plan(spec, target_error=target, pilot_replicas=pilot_replicas)
     plan_s = time.perf_counter() - t0
     print(f"\n=== {name}: hsjax plan --target-error {target:g} --pilot-replicas {pilot_replicas} "
-          f"({plan_s:.1f} s)\n" + estimates.format_plan(result), flush=True)
+          f"({plan_s:.1f} s)\n" + planning.format_plan(result), flush=True)
     best = result["recommended"]
-    run_spec = dataclasses.replace(estimates.plan_spec(spec, best, result["mode"]), seed=spec.seed + 1000)
+    run_spec = dataclasses.replace(planning.plan_spec(spec, best, result["mode"]), seed=spec.seed + 1000)
     load_before = os.getloadavg()[0]
     summary = jobs.execute(run_spec, None, progress=False)
     est = summary["estimates"]["quantities"][result["quantity"]]

@@ -606,6 +606,7 @@ def _run_scan(args) -> dict:
 def _run_file(args) -> dict:
     from .config import ScanSpec, load_scene_file
     from .jobs import execute, resume
+    from .outputs import is_grouped_scan
 
     every = args.checkpoint_every
     if args.resume is not None:
@@ -618,6 +619,13 @@ def _run_file(args) -> dict:
         if isinstance(spec, ScanSpec):
             raise ValueError("--resume: a size scan resumes from the recipe stored in its folder; drop the scene "
                              f"file {args.scene!r}")
+        if is_grouped_scan(args.resume):  # its jobs resume through the study that built them
+            if spec is not None or args.replicas is not None or args.out is not None:
+                raise ValueError(f"--resume {args.resume!r}: a grouped size scan resumes from its own run.json; "
+                                 "give no scene file, --replicas or --out")
+            from .studies import resume_size_scan
+
+            return resume_size_scan(args.resume, progress=not args.no_progress, checkpoint_every=every).summary
         return resume(args.resume, spec, replicas=args.replicas, out_dir=args.out,
                       progress=not args.no_progress, checkpoint_every=every, overwrite=args.overwrite)
     if args.scene is None:
@@ -641,7 +649,7 @@ def _run_file(args) -> dict:
 
 def _run_plan(args) -> dict:
     from .config import load_scene_file
-    from .estimates import PlanError, plan
+    from .planning import PlanError, plan
 
     if args.target_error is None and args.budget is None:
         raise PlanError("plan: give --target-error E, --budget SECONDS, or both")
@@ -680,7 +688,7 @@ def main(argv=None) -> int:
 
                 print(dumps(result, indent=2))
             else:
-                from .estimates import format_plan
+                from .planning import format_plan
 
                 print(format_plan(result))
             return 0
@@ -697,7 +705,7 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         out = getattr(args, "resume", None) or getattr(args, "out", None)
         hint = ""
-        from .studies import checkpointed_folders
+        from .outputs import checkpointed_folders
 
         if out and checkpointed_folders(out):  # a run's, or a grouped scan's job folders
             hint = f" (checkpoint saved; continue with: hsjax run --resume {out})"

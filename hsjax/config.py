@@ -269,7 +269,7 @@ def check_settling_keys(kind: str, options: dict, name=None) -> None:
                                   "its packing fraction stops rising); without it this would be ignored")
 
 
-def _check_protocol(index: int, entry) -> ProtocolSpec:
+def check_protocol(index: int, entry) -> ProtocolSpec:
     where = f"protocol[{index}]"
     if not isinstance(entry, dict):
         raise ConfigError(f"{where}: expected a table with a 'kind', got {entry!r}")
@@ -407,7 +407,7 @@ def parse_config(data: dict, source: Optional[str] = None):
     protocols = data.get("protocol", [{"kind": "pour"}])
     if not isinstance(protocols, list) or not protocols:
         raise ConfigError("protocol: expected a non-empty list of [[protocol]] tables")
-    specs = [_check_protocol(i, entry) for i, entry in enumerate(protocols)]
+    specs = [check_protocol(i, entry) for i, entry in enumerate(protocols)]
     check_protocols(scene, specs)
     return RunSpec(scene=scene, init=InitSpec(method, init_options), protocols=specs, seed=seed,
                    replicas=replicas, source=source)
@@ -456,7 +456,7 @@ def _parse_scan(data: dict, source: Optional[str]) -> ScanSpec:
     protocols = data.get("protocol", [{"kind": "pour"}])
     if not isinstance(protocols, list) or not protocols:
         raise ConfigError("protocol: expected a non-empty list of [[protocol]] tables")
-    specs = [_check_protocol(i, entry) for i, entry in enumerate(protocols)]
+    specs = [check_protocol(i, entry) for i, entry in enumerate(protocols)]
     for i, (n, d) in enumerate(parsed):  # every system's scene and protocols, before any compile
         try:
             scene = Scene.create(n, data["box"], d, max_move=fraction * d, **common)
@@ -525,15 +525,15 @@ def spec_to_dict(spec: RunSpec, replicas: Optional[int] = None) -> dict:
     out = dict(spec.scene.to_dict())
     out.update(seed=int(spec.seed), replicas=int(replicas or spec.replicas),
                init=dict(method=spec.init.method, **spec.init.options),
-               protocol=[dict(kind=p.kind, **_plain(p.options)) for p in spec.protocols])
+               protocol=[dict(kind=p.kind, **to_plain(p.options)) for p in spec.protocols])
     return out
 
 
-def _plain(value):
+def to_plain(value):
     if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
+        return {k: to_plain(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
+        return [to_plain(v) for v in value]
     if hasattr(value, "to_dict"):
         return value.to_dict()
     if hasattr(value, "item"):

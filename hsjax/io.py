@@ -16,7 +16,7 @@ import threading
 
 import numpy as np
 
-__all__ = ["atomic_write_bytes", "write_json", "write_npz", "write_csv", "ensure_writable_dir",
+__all__ = ["atomic_write_bytes", "atomic_write_with", "write_json", "write_npz", "write_csv", "ensure_writable_dir",
            "OutputError", "file_mode", "json_ready", "dumps"]
 
 _UMASK_LOCK = threading.Lock()
@@ -105,6 +105,22 @@ def json_ready(value):
 def dumps(obj, **kwargs) -> str:
     """Strict JSON text of ``obj`` (see :func:`json_ready`)."""
     return json.dumps(json_ready(obj), allow_nan=False, default=_json_default, **kwargs)
+
+
+def atomic_write_with(path, write) -> None:
+    """Atomically write ``path`` with ``write(temporary_path)`` (a library that writes files by
+    name itself, like gsd): the temporary file in the same folder is renamed over ``path`` once
+    complete, and removed on failure."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    tmp = os.path.join(folder, f".tmp-{os.getpid()}-{threading.get_ident()}-{os.path.basename(path)}")
+    try:
+        write(tmp)
+        os.chmod(tmp, file_mode())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 def write_json(path, obj) -> None:

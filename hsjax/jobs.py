@@ -15,10 +15,12 @@ checkpoint interval.
 
 from __future__ import annotations
 
+import concurrent.futures
 import hashlib
 import json
 import os
 import platform
+import threading
 import time
 import types
 from typing import Callable, List, Optional
@@ -26,7 +28,7 @@ from typing import Callable, List, Optional
 import jax
 import numpy as np
 
-from . import __version__, initial, outputs
+from . import __version__, initial, outputs, tables
 from . import checkpoint as ckpt_lib
 from . import io as io_lib
 from . import protocols as protocols_lib
@@ -37,7 +39,7 @@ from .config import ProtocolSpec, RunSpec, check_protocols, scene_from_dict, spe
 __all__ = ["initial_positions", "execute", "run_job", "resume", "bulk_summary", "TraceRecorder",
            "recipe_fingerprint"]
 
-CHECKPOINT_FOLDER = "checkpoints"
+CHECKPOINT_FOLDER = outputs.CHECKPOINT_FOLDER
 
 
 def initial_positions(scene, init_spec, key) -> np.ndarray:
@@ -293,7 +295,7 @@ def _pour_convergence(ens, res, opts) -> dict:
         out["last_window_drift_note"] = "null: the member ran fewer than two complete windows"
     scene = ens.scene
     bulk = bulk_summary(scene, np.asarray(ens.state.positions), np.asarray(ens.state.active), np.asarray(ens.diameters))
-    gravity = float(np.mean(protocols_lib._gravity(ens)))
+    gravity = float(np.mean(protocols_lib.member_gravity(ens)))
     report = estimates.pour_convergence(dict(out, passes=res.passes.tolist(), converged=res.converged.tolist(),
                                              reference_diameter=float(scene.reference_diameter)),
                                         bulk["mean_height"], bulk.get("bulk_packing_fraction"), gravity)
@@ -542,13 +544,11 @@ class _Job:
         )
         summary.update(bulk_summary(scene, final, active, member_d if padded else None))
         self._add_estimates(summary, scene, final, member_d, active)
-        from . import studies
-
         study = self.recipe.get("study")
         if study:
             summary["study"] = study
             if study.get("kind") == "size_scan":
-                summary["size_scan"] = studies.size_scan_table(summary, study["systems"], study["members"])
+                summary["size_scan"] = tables.size_scan_table(summary, study["systems"], study["members"])
         if any(p["kind"] == "anneal" for p in self.results):
             phi, region = summary.get("bulk_packing_fraction"), "3 d above the floor to 2 d below the top"
             if scene.has_floor and (phi is None or any(v is None for v in phi)):
@@ -556,7 +556,7 @@ class _Job:
                 thin = protocols_lib.member_packing_fractions(ens, floor_margin=1.0, top_margin=1.0)
                 phi = [None if np.isnan(v) else float(v) for v in thin]
                 region = "1 d above the floor to 1 d below the top (too thin a bed for 3 d / 2 d)"
-            summary["schedule_sweep"] = studies.schedule_table(summary, phi, region)
+            summary["schedule_sweep"] = tables.schedule_table(summary, phi, region)
         if self.folder is None:
             return summary
         stage = self.folder.stage
@@ -588,10 +588,10 @@ class _Job:
         box = np.asarray(scene.box, np.float64)
         masses = np.asarray(ens.weights, np.float64) * float(scene.reference_diameter)
         energies = protocols_lib.member_energies(ens)
-        _atomic(stage("final.gsd"), lambda p: trajectory.write_gsd(
+        io_lib.atomic_write_with(stage("final.gsd"), lambda p: trajectory.write_gsd(
             p, final, member_d, box, active=active, masses=masses, sweeps=[self.done] * ens.size,
             members=np.arange(ens.size), energies=energies))
-        _atomic(stage("final.xyz"), lambda p: trajectory.write_xyz(
+        io_lib.atomic_write_with(stage("final.xyz"), lambda p: trajectory.write_xyz(
             p, final, member_d, box, periodic=scene.periodic, active=active, sweeps=[self.done] * ens.size,
             members=np.arange(ens.size), energies=energies))
         if self.frames:
@@ -600,14 +600,14 @@ class _Job:
             sweeps = [f[1] for f in self.frames]
             for b in range(ens.size):
                 base = os.path.join(folder, f"member_{b:03d}")
-                _atomic(base + ".gsd", lambda p, b=b: trajectory.write_gsd(
+                io_lib.atomic_write_with(base + ".gsd", lambda p, b=b: trajectory.write_gsd(
                     p, stack[b], member_d[b], box, active=active[b], masses=masses[b], sweeps=sweeps,
                     members=[b] * len(sweeps)))
-                _atomic(base + ".xyz", lambda p, b=b: trajectory.write_xyz(
+                io_lib.atomic_write_with(base + ".xyz", lambda p, b=b: trajectory.write_xyz(
                     p, stack[b], member_d[b], box, periodic=scene.periodic, active=active[b], sweeps=sweeps,
                     members=[b] * len(sweeps)))
         if summary.get("size_scan") is not None:
-            studies.write_size_scan_csv(stage("size_scan.csv"), summary["size_scan"])
+            tables.write_size_scan_csv(stage("size_scan.csv"), summary["size_scan"])
         io_lib.write_json(stage("summary.json"), summary)
         return summary
 
@@ -626,17 +626,6 @@ def _member_groups(recipe, summary, batch):
     if anneals:
         return np.asarray(anneals[-1]["schedule_of_member"], np.int64), [s["label"] for s in anneals[-1]["schedules"]]
     return None, None
-
-
-def _atomic(path, write):
-    folder = os.path.dirname(os.path.abspath(path))
-    tmp = os.path.join(folder, f".tmp-{os.getpid()}-{os.path.basename(path)}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 # ----------------------------------------------------------------------------- entry points
@@ -678,37 +667,78 @@ def run_job(ens, protocols, *, recipe: dict, out_dir: Optional[str] = None, prog
         raise ValueError(f"trace_every: expected an integer >= 1, got {trace_every!r}")
     if int(checkpoint_every or 0) < 0:
         raise ValueError(f"--checkpoint-every: expected an integer >= 0, got {checkpoint_every!r}")
-    return _run_job(ens, protocols, recipe=recipe, out_dir=out_dir, progress=progress, trace_every=trace_every,
+    return run_job_outcome(ens, protocols, recipe=recipe, out_dir=out_dir, progress=progress, trace_every=trace_every,
                     checkpoint_every=checkpoint_every, chunk_hook=chunk_hook, init_seconds=init_seconds,
                     overwrite=overwrite)[0]
 
 
-def _run_job(ens, protocols, *, recipe, out_dir, progress, trace_every, checkpoint_every, chunk_hook,
-             init_seconds, overwrite=False, parent=None, name=None):
-    """:func:`run_job`; returns ``(summary, job)``. With ``parent``, the job's folder is
-    ``parent.child(name)`` and commits with its study."""
+def run_job_outcome(ens, protocols, *, recipe, out_dir, progress, trace_every, checkpoint_every, chunk_hook,
+                    init_seconds, overwrite=False, parent=None, name=None):
+    """:func:`run_job`, returning ``(summary, job)``: the job keeps the final ensemble, samples
+    and trace a study merges. With ``parent`` (a study's :class:`~hsjax.outputs.RunFolder`) the
+    job's folder is ``parent.child(name)`` and commits with its study."""
     recipe = dict(recipe, trace_every=int(trace_every))
     folder = open_folder(out_dir, recipe, overwrite=overwrite, parent=parent, name=name)
     job = _Job(ens, protocols, recipe=recipe, folder=folder, progress=progress, trace_every=trace_every,
                checkpoint_every=checkpoint_every, chunk_hook=chunk_hook, init_seconds=init_seconds)
-    with _aborting(folder):
+    with outputs.aborting(folder):
         return job.run(), job
 
 
-class _aborting:
-    """Context: on any exception (Ctrl-C included) drop the folder's staged files, so that a
-    failed run leaves its folder as it was (apart from checkpoints it can resume from)."""
+def run_side_by_side(tasks, *, workers: int = 1, order=None, chunk_hook: Optional[Callable] = None) -> list:
+    """Run jobs side by side in host threads, with one stop for all of them.
 
-    def __init__(self, folder):
-        self.folder = folder
+    Each task is ``task(hook)`` and runs one job (:func:`run_job_outcome` or
+    :func:`resume_job_outcome`) with ``hook`` as its ``chunk_hook``. The hook calls ``chunk_hook``
+    and, once any job has failed or the caller was interrupted (Ctrl-C), stops the job at its next
+    chunk as Ctrl-C does: it saves its checkpoint and raises ``KeyboardInterrupt``. So an error or
+    Ctrl-C anywhere leaves every started job resumable from its latest chunk.
 
-    def __enter__(self):
-        return self.folder
+    Args:
+        tasks: the callables, one per job.
+        workers: threads (1: in turn, in the calling thread).
+        order: the order to start them in (default as given; a study starts its largest first,
+            so that the last ones are short).
+        chunk_hook: ``chunk_hook(job)`` after every chunk of every job (in the job's thread).
 
-    def __exit__(self, kind, value, traceback):
-        if kind is not None and self.folder is not None:
-            self.folder.abort()
-        return False
+    Returns:
+        the tasks' results, in the order of ``tasks``.
+
+    Raises:
+        the first real error of any job (else ``KeyboardInterrupt``), after every job stopped.
+    """
+    stop = threading.Event()
+
+    def hook(job):
+        if chunk_hook is not None:
+            chunk_hook(job)
+        if stop.is_set():  # another job failed, or the main thread was interrupted
+            raise KeyboardInterrupt
+
+    order = list(range(len(tasks))) if order is None else list(order)
+    outcomes = [None] * len(tasks)
+    if workers <= 1:
+        for j in order:
+            outcomes[j] = tasks[j](hook)
+        return outcomes
+    with concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="hsjax-job") as pool:
+        futures = {pool.submit(tasks[j], hook): j for j in order}
+        try:
+            done, _ = concurrent.futures.wait(futures, return_when=concurrent.futures.FIRST_EXCEPTION)
+            if any(f.exception() is not None for f in done):
+                stop.set()
+            concurrent.futures.wait(futures)
+        except KeyboardInterrupt:
+            stop.set()  # every running job saves its checkpoint at its next chunk and stops
+            concurrent.futures.wait(futures)
+            raise
+        failures = [f.exception() for f in futures if f.exception() is not None]
+        if failures:
+            real = [e for e in failures if not isinstance(e, KeyboardInterrupt)]
+            raise (real or failures)[0]
+        for future, j in futures.items():
+            outcomes[j] = future.result()
+    return outcomes
 
 
 def execute(spec: RunSpec, out_dir: Optional[str] = None, *, replicas: Optional[int] = None,
@@ -724,7 +754,7 @@ def execute(spec: RunSpec, out_dir: Optional[str] = None, *, replicas: Optional[
     recipe = dict(spec_to_dict(spec, replicas=batch), trace_every=int(trace_every))
     # claim the folder before the (possibly long) insertion: a bad folder fails at once
     folder = open_folder(out_dir, recipe, overwrite=overwrite)
-    with _aborting(folder):
+    with outputs.aborting(folder):
         order_key, member_keys, init_keys = rng_lib.ensemble_keys(spec.seed, batch)
         t0 = time.perf_counter()
         starts = np.stack([initial_positions(scene, spec.init, init_keys[b]) for b in range(batch)])
@@ -751,9 +781,8 @@ def resume(run_dir, spec: Optional[RunSpec] = None, *, replicas: Optional[int] =
     """Continue a run from its latest checkpoint (bit-identical to an uninterrupted run).
 
     Args:
-        run_dir: the run's output folder (holding ``checkpoints/``), or the top folder of a size
-            scan in the grouped layout (:func:`hsjax.studies.resume_size_scan`, which resumes
-            every job's folder).
+        run_dir: the run's output folder (holding ``checkpoints/``); the top folder of a size
+            scan in the grouped layout resumes with :func:`hsjax.studies.resume_size_scan`.
         spec: optional scene file; it must describe the same run (scene, seed, replicas, init,
             protocols) as the checkpoint.
         replicas: optional, checked against the checkpoint like ``spec``.
@@ -764,23 +793,19 @@ def resume(run_dir, spec: Optional[RunSpec] = None, *, replicas: Optional[int] =
     Raises:
         CheckpointError: no checkpoint, a corrupt one, or one that belongs to another run.
     """
-    from . import studies
-
-    if studies.is_grouped_scan(run_dir):
-        if spec is not None or replicas is not None or out_dir is not None:
-            raise ckpt_lib.CheckpointError(
-                f"--resume {os.fspath(run_dir)!r}: a grouped size scan resumes from its own run.json; "
-                "give no scene file, --replicas or --out")
-        return studies.resume_size_scan(run_dir, progress=progress, checkpoint_every=checkpoint_every,
-                                        chunk_hook=chunk_hook).summary
-    return _resume_job(run_dir, spec, replicas=replicas, out_dir=out_dir, progress=progress,
+    if outputs.is_grouped_scan(run_dir):
+        # a grouped scan's jobs are built by hsjax.studies (which builds on this module)
+        raise ckpt_lib.CheckpointError(
+            f"--resume {os.fspath(run_dir)!r}: a size scan in the grouped layout; resume it with "
+            "hsjax.studies.resume_size_scan (or hsjax run --resume), which resumes every job's folder")
+    return resume_job_outcome(run_dir, spec, replicas=replicas, out_dir=out_dir, progress=progress,
                        checkpoint_every=checkpoint_every, chunk_hook=chunk_hook, overwrite=overwrite)[0]
 
 
-def _resume_job(run_dir, spec=None, *, replicas=None, out_dir=None, progress=True, checkpoint_every=None,
-                chunk_hook=None, overwrite=False, parent=None, name=None):
-    """:func:`resume` of one job's folder; returns ``(summary, job)``. With ``parent`` (a resumed
-    study's folder) the job's folder is ``parent.child(name)``."""
+def resume_job_outcome(run_dir, spec=None, *, replicas=None, out_dir=None, progress=True, checkpoint_every=None,
+                       chunk_hook=None, overwrite=False, parent=None, name=None):
+    """:func:`resume` of one job's folder, returning ``(summary, job)``. With ``parent`` (a
+    resumed study's folder) the job's folder is ``parent.child(name)``."""
     folder = checkpoint_folder(run_dir)
     checkpointer = ckpt_lib.Checkpointer(folder)
     tree, meta = checkpointer.restore()
@@ -824,5 +849,5 @@ def _resume_job(run_dir, spec=None, *, replicas=None, out_dir=None, progress=Tru
                trace_every=int(meta.get("trace_every", recipe.get("trace_every", 100))),
                checkpoint_every=every, chunk_hook=chunk_hook, checkpoint_dir=folder)
     job.load(tree, meta)
-    with _aborting(out_folder):
+    with outputs.aborting(out_folder):
         return job.run(), job

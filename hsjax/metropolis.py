@@ -647,7 +647,7 @@ def ensemble_sweep(scene, spec, order_key, member_keys, state, params, diameters
 
 # ----------------------------------------------------------------------------- init / single packing
 @functools.partial(jax.jit, static_argnames=("spec",))
-def _build_batch(scene, positions, active, diameters, *, spec):
+def build_batch_lists(scene, positions, active, diameters, *, spec):
     """Lists of a batch (module level, so it compiles once per scene statics, spec and B)."""
     return jax.vmap(lambda p, a, d: nbr_lib.build(scene, p, a, spec, d))(positions, active, diameters)
 
@@ -673,7 +673,7 @@ def ensemble_init(scene, positions, active=None, spec: Optional[nbr_lib.Neighbou
     if spec is None:
         spec = nbr_lib.allocate(scene, np.asarray(pos), np.asarray(act), diameters=np.asarray(diam),
                                 all_pairs=all_pairs)
-    neighbours, error = _build_batch(scene, pos, act, diam, spec=spec)
+    neighbours, error = build_batch_lists(scene, pos, act, diam, spec=spec)
     state = PackingState(
         positions=pos,
         active=act,

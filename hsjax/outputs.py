@@ -40,7 +40,9 @@ numbers as ``null``):
 
 from __future__ import annotations
 
+import contextlib
 import fnmatch
+import json
 import os
 import shutil
 import zipfile
@@ -52,7 +54,8 @@ from . import io as io_lib
 from .io import OutputError, file_mode
 
 __all__ = ["FORMAT_VERSION", "RUN_ENTRIES", "RunFolder", "file_mode", "run_entries", "write_final",
-           "read_final", "OutputError"]
+           "read_final", "OutputError", "checkpointed_folders", "holds_checkpoints", "is_grouped_scan",
+           "read_recipe", "aborting"]
 
 #: Version of the run-folder format (``final.npz`` and ``summary.json`` carry it).
 FORMAT_VERSION = 1
@@ -221,7 +224,7 @@ class RunFolder:
     @property
     def checkpoint_dir(self) -> str:
         """Checkpoints are written in place: a run killed hard resumes from them."""
-        return os.path.join(self.path, "checkpoints")
+        return os.path.join(self.path, CHECKPOINT_FOLDER)
 
     def publish(self) -> None:
         """Move the live files (``run.json``, ``progress.json``, ``starts.npz``) into place: the
@@ -277,6 +280,58 @@ class RunFolder:
     def __exit__(self, kind, value, traceback) -> None:
         if kind is not None:
             self.abort()
+
+
+@contextlib.contextmanager
+def aborting(folder: Optional[RunFolder]):
+    """Run a block; on any exception (Ctrl-C included) drop ``folder``'s staged files, so that a
+    failed run leaves its folder as it was (apart from checkpoints it can resume from). ``None``
+    (a run without outputs): nothing to drop."""
+    try:
+        yield folder
+    except BaseException:
+        if folder is not None:
+            folder.abort()
+        raise
+
+
+# ----------------------------------------------------------------------------- what a folder holds
+CHECKPOINT_FOLDER = "checkpoints"
+
+
+def holds_checkpoints(folder) -> bool:
+    """Whether ``folder/checkpoints`` holds a complete checkpoint (a numbered step folder)."""
+    inner = os.path.join(os.fspath(folder), CHECKPOINT_FOLDER)
+    return os.path.isdir(inner) and any(name.isdigit() and os.path.isdir(os.path.join(inner, name))
+                                        for name in os.listdir(inner))
+
+
+def checkpointed_folders(run_dir) -> list:
+    """``run_dir`` and those of its immediate sub-folders (a grouped scan's job folders) that hold
+    checkpoints."""
+    run_dir = os.fspath(run_dir)
+    if not os.path.isdir(run_dir):
+        return []
+    folders = [run_dir] + sorted(os.path.join(run_dir, f) for f in os.listdir(run_dir))
+    return [f for f in folders if os.path.isdir(f) and holds_checkpoints(f)]
+
+
+def read_recipe(run_dir) -> Optional[dict]:
+    """The parsed ``run.json`` of a run folder (None if missing or unreadable)."""
+    path = os.path.join(os.fspath(run_dir), "run.json")
+    try:
+        with open(path) as handle:
+            recipe = json.load(handle)
+    except (OSError, ValueError):
+        return None
+    return recipe if isinstance(recipe, dict) else None
+
+
+def is_grouped_scan(run_dir) -> bool:
+    """Whether ``run_dir`` is the top folder of a size scan in the grouped layout (its jobs' run
+    folders inside it, resumed by :func:`hsjax.studies.resume_size_scan`)."""
+    study = (read_recipe(run_dir) or {}).get("study")
+    return isinstance(study, dict) and study.get("kind") == "size_scan" and study.get("layout") == "grouped"
 
 
 # ----------------------------------------------------------------------------- final.npz

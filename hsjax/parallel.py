@@ -8,7 +8,7 @@ contiguous blocks, one per device, and no data ever crosses between devices insi
 **One process, several devices.** :func:`shard_ensemble` places the member axis on a 1-D
 ``jax.sharding.Mesh`` with axis name ``"members"`` (``NamedSharding(mesh, P("members"))``) and
 records that sharding on the ensemble (``Ensemble.sharding``). :func:`hsjax.run.run_chunk` then
-runs :func:`run_chunk_sharded`: the unchanged chunk body (:func:`hsjax.run._chunk_impl`) under
+runs :func:`run_chunk_sharded`: the unchanged chunk body (:func:`hsjax.run.chunk_body`) under
 ``jax.shard_map``, so each device runs the sweeps of its own B / D members, the outputs keep the
 member sharding, and each chunk's table is placed with ``P(None, "members")`` before the call.
 ``shard_map`` rather than letting the compiler partition a plain ``jit``: the sequential kernel
@@ -178,7 +178,7 @@ def _sharded_chunk(mesh, spec, cell_capacity, independent_orders, monitor):
     m, t, r = P(MEMBER_AXIS), P(None, MEMBER_AXIS), P()
 
     def local(scene, order_key, member_keys, state, table, diameters, weights, monitor_state, start_index):
-        return run_lib._chunk_impl(scene, order_key, member_keys, state, table, diameters, weights,
+        return run_lib.chunk_body(scene, order_key, member_keys, state, table, diameters, weights,
                                    monitor_state, start_index, spec=spec, cell_capacity=cell_capacity,
                                    independent_orders=independent_orders, monitor=monitor)
 
@@ -215,6 +215,9 @@ def run_chunk_sharded(ens: run_lib.Ensemble, table, monitor=None, monitor_state=
         raise ValueError(f"table: expected (length, B = {ens.size}) leaves, got {np.shape(table.temperature)}")
     fn = _sharded_chunk(ens.sharding.mesh, ens.spec, ens.cell_capacity, ens.independent_orders, monitor)
     return fn(*_sharded_arguments(ens, table, monitor_state, start_index))
+
+
+run_lib.register_sharded_runner(run_chunk_sharded)  # run.run_chunk dispatches sharded ensembles here
 
 
 def chunk_collectives(ens: run_lib.Ensemble, length: int, monitor=None, monitor_state=None) -> list:

@@ -225,7 +225,8 @@ def pour_monitor(scene, *, criterion=POUR_DEFAULTS["criterion"], window=POUR_DEF
 
 
 # ----------------------------------------------------------------------------- helpers
-def _gravity(ens) -> np.ndarray:
+def member_gravity(ens) -> np.ndarray:
+    """(B,) gravity strength of each member (its per-member default where the ensemble has one)."""
     if ens.defaults and "gravity_strength" in ens.defaults:
         return np.asarray(ens.defaults["gravity_strength"], np.float64)
     return np.full(ens.size, float(ens.scene.gravity_strength))
@@ -238,7 +239,7 @@ def member_energies(ens) -> np.ndarray:
     z = np.asarray(ens.state.positions, np.float64)[..., 2]
     w = np.asarray(ens.weights, np.float64)
     act = np.asarray(ens.state.active)
-    return _gravity(ens) * np.sum(np.where(act, w * z, 0.0), axis=-1)
+    return member_gravity(ens) * np.sum(np.where(act, w * z, 0.0), axis=-1)
 
 
 def member_packing_fractions(ens, **options) -> np.ndarray:
@@ -554,7 +555,7 @@ def shake(ens: run_lib.Ensemble, *, amplitude=None, cycles: int = 10, passes: Op
         chunk = _default_chunk(criterion, window, max_sweeps)
     cap = int(np.max(max_sweeps))
     packing_options = dict(packing_options or {})
-    gravity = _gravity(ens)
+    gravity = member_gravity(ens)
     lift_energy = gravity * amplitude * np.sum(np.where(act, np.asarray(ens.weights, np.float64), 0.0), axis=1)
 
     if resume is None:

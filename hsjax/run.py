@@ -54,6 +54,8 @@ __all__ = [
     "params_table",
     "select_members",
     "run_chunk",
+    "chunk_body",
+    "register_sharded_runner",
     "run_sweeps",
     "TRACE_COUNTER",
 ]
@@ -104,7 +106,7 @@ class Ensemble:
 
 
 def _build_lists(scene, positions, active, diameters, *, spec):
-    return mp._build_batch(scene, positions, active, diameters, spec=spec)
+    return mp.build_batch_lists(scene, positions, active, diameters, spec=spec)
 
 
 def _ensemble_init(scene, positions, active, diameters, all_pairs=None):
@@ -303,8 +305,11 @@ class Monitor(NamedTuple):
     frozen: Callable
 
 
-def _chunk_impl(scene, order_key, member_keys, state, table, diameters, weights, monitor_state,
-                start_index, *, spec, cell_capacity, independent_orders, monitor):
+def chunk_body(scene, order_key, member_keys, state, table, diameters, weights, monitor_state,
+               start_index, *, spec, cell_capacity, independent_orders, monitor):
+    """One chunk of sweeps as a ``lax.scan`` (traced; :func:`run_chunk` jits it, and
+    :mod:`hsjax.parallel` runs the same body under ``shard_map``). Returns ``(state,
+    monitor_state, infos)``."""
     TRACE_COUNTER["chunk"] += 1
 
     def body(carry, x):
@@ -328,15 +333,24 @@ def _chunk_impl(scene, order_key, member_keys, state, table, diameters, weights,
     return state, monitor_state, infos
 
 
-_chunk_jit = jax.jit(_chunk_impl, static_argnames=("spec", "cell_capacity", "independent_orders", "monitor"))
+_SHARDED_RUNNER = [None]  # set by register_sharded_runner
+
+
+def register_sharded_runner(runner) -> None:
+    """Set the function that runs a chunk of a sharded ensemble (``hsjax.parallel`` does, on
+    import): ``runner(ens, table, monitor, monitor_state, start_index)``."""
+    _SHARDED_RUNNER[0] = runner
+
+
+_chunk_jit = jax.jit(chunk_body, static_argnames=("spec", "cell_capacity", "independent_orders", "monitor"))
 
 
 def run_chunk(ens: Ensemble, table: SweepParams, monitor=None, monitor_state=None, start_index=0):
     """Run one chunk (no host checks). Returns ``(state, monitor_state, infos (S, B))``."""
     if ens.sharding is not None:
-        from . import parallel  # imported here: parallel imports this module
-
-        return parallel.run_chunk_sharded(ens, table, monitor, monitor_state, start_index)
+        # only hsjax.parallel shards an ensemble, and it registers its runner when imported: this
+        # module needs no import of it (parallel builds on run, not the reverse)
+        return _SHARDED_RUNNER[0](ens, table, monitor, monitor_state, start_index)
     return _chunk_jit(ens.scene, ens.order_key, ens.member_keys, ens.state, table, ens.diameters,
                       ens.weights, monitor_state, jnp.asarray(start_index, jnp.int32), spec=ens.spec,
                       cell_capacity=ens.cell_capacity, independent_orders=ens.independent_orders,

@@ -7,8 +7,9 @@ runs in one call, in one of two layouts (``layout=``):
 * ``"padded"``: *one* ensemble of every member, each padded to the largest N (below);
 * ``"grouped"``: one ensemble per system, its replicas batched, no padding (a system holding more
   than one worker's share of the moves is split into replica blocks, :func:`plan_jobs`); the jobs
-  run side by side in a pool of host threads (``workers``, default one per CPU core), each on its
-  own compiled program, and their outputs are merged into one summary and one ``final.*`` set.
+  run side by side in host threads through the job runner (:func:`hsjax.jobs.run_side_by_side`;
+  ``workers``, default one per CPU core), each on its own compiled program, and their outputs are
+  merged into one summary and one ``final.*`` set.
 * ``"auto"`` (default): grouped on a CPU backend, padded on an accelerator.
 
 Why two: a CPU executes every slot of a padded sweep. With the thesis's sizes (65 % of the
@@ -36,7 +37,7 @@ its own trial step ``delta = max_move_fraction * d`` and its own masses ``m = d_
 ``T* = kT / (m g d)`` exactly those of the same system run alone. The padding slots are parked on
 a sparse grid in the upper half of the box (distinct points; they are never seen by the physics).
 The scene's own ``diameters`` are placeholders (the largest and smallest diameter of the scan and
-the largest system's): ``final.npz`` stores the members' own as ``member_diameters``.
+the largest system's): ``final.npz`` stores each member's own (``diameters`` (B, N)).
 
 A padded member samples the same distribution as the unpadded system: its active spheres see
 the same constraints and the same Metropolis rule. It is *not* bit-identical to the unpadded run:
@@ -52,12 +53,11 @@ schedule, the final bulk packing fraction's mean, standard deviation and standar
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
+import functools
 import math
 import os
 import re
-import threading
 import time
 import zipfile
 from typing import Optional, Sequence
@@ -74,10 +74,12 @@ from .config import (
     InitSpec,
     ProtocolSpec,
     RunSpec,
-    _check_protocol,
+    check_protocol,
     check_protocols,
 )
+from .outputs import holds_checkpoints, is_grouped_scan
 from .scene import Scene
+from .tables import group_statistics, size_scan_table, write_size_scan_csv
 
 __all__ = [
     "THESIS_SIZES",
@@ -251,48 +253,24 @@ def grouped_ensembles(systems, box=(3.0, 3.0, 5.0), *, replicas: int = 1, seed=0
     return out
 
 
-def group_statistics(values, groups, num_groups: int) -> list:
-    """Per group: mean, standard deviation (ddof 1), standard error, count, values (undefined
-    member values ignored).
-
-    A statistic the group's values cannot define is None, and ``note`` says why (no defined
-    value; one value has no spread), so that JSON outputs stay strict.
-    """
-    values = np.asarray([np.nan if v is None else v for v in values], np.float64)
-    out = []
-    for g in range(num_groups):
-        v = values[np.asarray(groups) == g]
-        v = v[~np.isnan(v)]
-        count = int(len(v))
-        std = float(np.std(v, ddof=1)) if count > 1 else None
-        entry = dict(mean=float(np.mean(v)) if count else None, std=std,
-                     sem=std / math.sqrt(count) if std is not None else None, count=count, values=v.tolist())
-        if count == 0:
-            entry["note"] = "no member has a defined value"
-        elif count == 1:
-            entry["note"] = "one member: no spread (run more replicas for an error bar)"
-        out.append(entry)
-    return out
-
-
 def _protocol_specs(protocols):
     specs = []
     for i, p in enumerate(protocols):
         if isinstance(p, ProtocolSpec):
             p = dict(kind=p.kind, **p.options)
         try:
-            specs.append(_check_protocol(i, dict(p)))
+            specs.append(check_protocol(i, dict(p)))
         except ConfigError as exc:
             raise ValueError(str(exc)) from None
     return specs
 
 
 def _recipe(scene, seed, replicas, protocols, study, init):
-    from .config import _plain
+    from .config import to_plain
 
     out = dict(scene.to_dict())
     out.update(seed=int(seed) if isinstance(seed, (int, np.integer)) else str(seed), replicas=int(replicas),
-               init=init, protocol=[dict(kind=p.kind, **_plain(p.options)) for p in protocols], study=study)
+               init=init, protocol=[dict(kind=p.kind, **to_plain(p.options)) for p in protocols], study=study)
     return out
 
 
@@ -453,7 +431,7 @@ def size_scan(systems=THESIS_SIZES, box=(3.0, 3.0, 5.0), *, replicas: int = 3, s
                  replicas_per_system=int(replicas), members=members.tolist(),
                  max_move_fraction=float(max_move_fraction))
     recipe = _recipe(scene, seed, ens.size, specs, study, dict(method="random (per system)"))
-    summary, job = jobs._run_job(ens, specs, recipe=recipe, out_dir=out_dir, progress=progress,
+    summary, job = jobs.run_job_outcome(ens, specs, recipe=recipe, out_dir=out_dir, progress=progress,
                                  trace_every=trace_every, checkpoint_every=checkpoint_every,
                                  chunk_hook=chunk_hook, init_seconds=time.perf_counter() - t0,
                                  overwrite=overwrite)
@@ -496,38 +474,8 @@ def plan_jobs(systems, replicas: int, workers: int) -> list:
     return plan
 
 
-def checkpointed_folders(run_dir) -> list:
-    """``run_dir`` and those of its immediate sub-folders (a grouped scan's job folders) that hold
-    checkpoints."""
-    from . import checkpoint as ckpt_lib
-    from .jobs import CHECKPOINT_FOLDER
-
-    run_dir = os.fspath(run_dir)
-    if not os.path.isdir(run_dir):
-        return []
-    folders = [run_dir] + sorted(os.path.join(run_dir, f) for f in os.listdir(run_dir))
-    return [f for f in folders
-            if os.path.isdir(f) and ckpt_lib.Checkpointer(os.path.join(f, CHECKPOINT_FOLDER)).steps()]
-
-
-def is_grouped_scan(run_dir) -> bool:
-    """Whether ``run_dir`` is the top folder of a size scan in the grouped layout."""
-    path = os.path.join(os.fspath(run_dir), "run.json")
-    if not os.path.isfile(path):
-        return False
-    import json
-
-    try:
-        with open(path) as handle:
-            recipe = json.load(handle)
-    except (OSError, ValueError):
-        return False
-    study = recipe.get("study") if isinstance(recipe, dict) else None
-    return isinstance(study, dict) and study.get("kind") == "size_scan" and study.get("layout") == "grouped"
-
-
 def _grouped_recipe(systems, settings, specs, plan):
-    from .config import _plain
+    from .config import to_plain
 
     replicas = settings["replicas"]
     members = np.repeat(np.arange(len(systems)), replicas)
@@ -536,12 +484,11 @@ def _grouped_recipe(systems, settings, specs, plan):
             for s, reps in plan]
     return dict(study=dict(kind="size_scan", layout="grouped", systems=[list(s) for s in systems],
                            replicas_per_system=replicas, members=members.tolist(), jobs=jobs),
-                settings=settings, protocol=[dict(kind=p.kind, **_plain(p.options)) for p in specs])
+                settings=settings, protocol=[dict(kind=p.kind, **to_plain(p.options)) for p in specs])
 
 
 def _grouped_scan(systems, settings, specs, *, out_dir, progress, checkpoint_every, chunk_hook, positions,
                   workers, plan=None, resuming=False, overwrite=False):
-    from . import jobs as jobs_lib
     from . import outputs
 
     if workers is None:
@@ -555,7 +502,7 @@ def _grouped_scan(systems, settings, specs, *, out_dir, progress, checkpoint_eve
     if out_dir is not None:  # refuses a folder holding another run (its checkpoints included)
         folder = outputs.RunFolder(out_dir, option="--resume" if resuming else "--out", resuming=resuming,
                                    overwrite=overwrite).claim()
-    with jobs_lib._aborting(folder):
+    with outputs.aborting(folder):
         return _run_grouped(systems, settings, specs, recipe, folder, progress=progress,
                             checkpoint_every=checkpoint_every, chunk_hook=chunk_hook, positions=positions,
                             workers=workers, resuming=resuming)
@@ -563,7 +510,6 @@ def _grouped_scan(systems, settings, specs, *, out_dir, progress, checkpoint_eve
 
 def _run_grouped(systems, settings, specs, recipe, folder, *, progress, checkpoint_every, chunk_hook,
                  positions, workers, resuming):
-    from . import checkpoint as ckpt_lib
     from . import jobs as jobs_lib
 
     job_specs = recipe["study"]["jobs"]
@@ -582,63 +528,34 @@ def _run_grouped(systems, settings, specs, recipe, folder, *, progress, checkpoi
         io_lib.write_json(folder.live("run.json"), dict(recipe, checkpoint_every=checkpoint_every))
         io_lib.write_npz(folder.live(GROUPED_STARTS),
                          **{f"system_{s}": np.asarray(ens.state.positions) for s, (ens, _) in enumerate(groups)})
-    stop = threading.Event()
     total = sum(n for n, _ in systems) * settings["replicas"]
 
-    def run_job(index):
+    def run_job(index, hook):
         spec = job_specs[index]
         s = spec["system"]
         n, d = systems[s]
         ens = groups[s][0] if len(spec["replicas"]) == settings["replicas"] else \
             run_lib.select_members(groups[s][0], spec["replicas"])
         sub = None if folder is None else os.path.join(folder.path, spec["folder"])
-
-        def hook(job):
-            if chunk_hook is not None:
-                chunk_hook(job)
-            if stop.is_set():  # another job failed, or the main thread was interrupted
-                raise KeyboardInterrupt
-
         job_study = dict(kind="size_scan_job", system=s, n=n, diameter=d, members=spec["members"])
         with run_lib.progress_label(f"N={n} "):
-            if resuming and sub is not None and ckpt_lib.Checkpointer(
-                    os.path.join(sub, jobs_lib.CHECKPOINT_FOLDER)).steps():
-                return jobs_lib._resume_job(sub, progress=progress, chunk_hook=hook,
-                                            checkpoint_every=checkpoint_every, parent=folder,
-                                            name=spec["folder"])
+            if resuming and sub is not None and holds_checkpoints(sub):
+                return jobs_lib.resume_job_outcome(sub, progress=progress, chunk_hook=hook,
+                                                   checkpoint_every=checkpoint_every, parent=folder,
+                                                   name=spec["folder"])
             job_recipe = _recipe(ens.scene, settings["seed"], ens.size, specs, job_study,
                                  dict(method="random (per system)"))
-            return jobs_lib._run_job(ens, specs, recipe=job_recipe, out_dir=None, progress=progress,
-                                     trace_every=settings["trace_every"], checkpoint_every=checkpoint_every,
-                                     chunk_hook=hook, init_seconds=init_seconds * n * ens.size / total,
-                                     parent=folder, name=spec["folder"])
+            return jobs_lib.run_job_outcome(ens, specs, recipe=job_recipe, out_dir=None, progress=progress,
+                                            trace_every=settings["trace_every"], checkpoint_every=checkpoint_every,
+                                            chunk_hook=hook, init_seconds=init_seconds * n * ens.size / total,
+                                            parent=folder, name=spec["folder"])
 
     # the largest jobs first, so that the pool's last jobs are short ones
     order = sorted(range(len(job_specs)),
                    key=lambda j: -systems[job_specs[j]["system"]][0] * len(job_specs[j]["replicas"]))
     t0 = time.perf_counter()
-    outcomes = [None] * len(job_specs)
-    if workers == 1:
-        for j in order:
-            outcomes[j] = run_job(j)
-    else:
-        with concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="hsjax-scan") as pool:
-            futures = {pool.submit(run_job, j): j for j in order}
-            try:
-                done, _ = concurrent.futures.wait(futures, return_when=concurrent.futures.FIRST_EXCEPTION)
-                if any(f.exception() is not None for f in done):
-                    stop.set()
-                concurrent.futures.wait(futures)
-            except KeyboardInterrupt:
-                stop.set()  # every running job saves its checkpoint at its next chunk and stops
-                concurrent.futures.wait(futures)
-                raise
-            failures = [f.exception() for f in futures if f.exception() is not None]
-            if failures:
-                real = [e for e in failures if not isinstance(e, KeyboardInterrupt)]
-                raise (real or failures)[0]
-            for future, j in futures.items():
-                outcomes[j] = future.result()
+    outcomes = jobs_lib.run_side_by_side([functools.partial(run_job, j) for j in range(len(job_specs))],
+                                         workers=workers, order=order, chunk_hook=chunk_hook)
     wall = time.perf_counter() - t0
     summaries = [o[0] for o in outcomes]
     runs = [o[1] for o in outcomes]
@@ -761,27 +678,12 @@ def _add_system_estimates(summary, systems, job_specs, runs, summaries, specs):
         for spec, s in zip(job_specs, summaries) for w in s.get("warnings", [])))
 
 
-def write_size_scan_csv(path, table):
-    """``size_scan.csv``: one row per system of a size scan's table."""
-    rows = []
-    for row in table:
-        st = row["bulk_packing_fraction"]
-        passes = row.get("passes")
-        cells = ["" if st[k] is None else f"{st[k]:.6g}" for k in ("mean", "std", "sem")]  # empty: undefined
-        rows.append([row["n"], f"{row['diameter']:.6g}", st["count"], *cells,
-                     "" if passes is None else " ".join(str(p) for p in passes)])
-    io_lib.write_csv(path,
-                     ["n", "diameter", "members", "bulk_packing_fraction_mean", "bulk_packing_fraction_std",
-                      "bulk_packing_fraction_sem", "passes"], rows)
-
-
 def _write_grouped_outputs(folder, result, runs, specs):
     """Top-level outputs of a grouped scan in the padded layout's format (members padded to N_max
     with an ``active`` mask), so readers of ``final.*`` need not know the layout; staged in the
     scan's :class:`~hsjax.outputs.RunFolder`."""
     from . import outputs, trajectory
     from . import protocols as protocols_lib
-    from .jobs import _atomic
 
     stage = folder.stage
 
@@ -811,9 +713,9 @@ def _write_grouped_outputs(folder, result, runs, specs):
                         groups=np.asarray(result.members),
                         labels=[f"N = {int(n)}, d = {float(d):g}" for n, d in result.systems])
     members = np.arange(batch)
-    _atomic(stage("final.gsd"), lambda p: trajectory.write_gsd(
+    io_lib.atomic_write_with(stage("final.gsd"), lambda p: trajectory.write_gsd(
         p, final, diameters, box, active=active, masses=masses, sweeps=sweeps, members=members, energies=energies))
-    _atomic(stage("final.xyz"), lambda p: trajectory.write_xyz(
+    io_lib.atomic_write_with(stage("final.xyz"), lambda p: trajectory.write_xyz(
         p, final, diameters, box, periodic=scene.periodic, active=active, sweeps=sweeps, members=members,
         energies=energies))
     kinds = [p.kind for p in specs]
@@ -870,20 +772,6 @@ def resume_size_scan(run_dir, *, progress: bool = True, checkpoint_every: Option
     return _grouped_scan(systems, settings, specs, out_dir=run_dir, progress=progress, checkpoint_every=every,
                          chunk_hook=chunk_hook, positions=starts, workers=_check_workers(workers), plan=plan,
                          resuming=True)
-
-
-def size_scan_table(summary, systems, members) -> list:
-    """Per-system statistics from a scan's summary."""
-    phi = summary.get("bulk_packing_fraction") or [None] * len(members)
-    stats = group_statistics(phi, members, len(systems))
-    pours = [p for p in summary["protocols"] if p["kind"] == "pour"]
-    table = []
-    for s, (n, d) in enumerate(systems):
-        row = dict(n=int(n), diameter=float(d), bulk_packing_fraction=stats[s])
-        if pours:
-            row["passes"] = [pours[-1]["passes"][b] for b in np.nonzero(np.asarray(members) == s)[0]]
-        table.append(row)
-    return table
 
 
 @dataclasses.dataclass
@@ -947,22 +835,3 @@ def schedule_sweep(scene, schedules: Sequence, *, replicas: int = 1, seed: int =
                                table=summary["schedule_sweep"])
 
 
-def schedule_table(summary, packing_fractions=None, region=None) -> Optional[list]:
-    """Per-schedule final packing fraction of the last anneal of a run summary (None if the run
-    had no anneal).
-
-    Args:
-        summary: the run summary.
-        packing_fractions: (B,) values (default the summary's bulk packing fraction).
-        region: description of the height region they were measured in.
-    """
-    anneals = [p for p in summary.get("protocols", []) if p["kind"] == "anneal"]
-    if not anneals:
-        return None
-    anneal = anneals[-1]
-    members = np.asarray(anneal["schedule_of_member"])
-    phi = packing_fractions if packing_fractions is not None else summary.get("bulk_packing_fraction")
-    phi = phi or [None] * len(members)
-    stats = group_statistics(phi, members, len(anneal["schedules"]))
-    return [dict(label=s["label"], schedule={k: v for k, v in s.items() if k != "label"},
-                 bulk_packing_fraction=dict(st, region=region)) for s, st in zip(anneal["schedules"], stats)]

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from hsjax import estimates, jobs
+from hsjax import estimates, jobs, planning
 from hsjax.cli import main
 from hsjax.config import InitSpec, ProtocolSpec, RunSpec
 from hsjax.scene import Scene, thesis_scene
@@ -96,7 +96,9 @@ def _pour_spec(n=40, replicas=1, max_sweeps=600, window=200, seed=0, tolerance=1
 
 
 def test_one_replica_capped_pour_says_no_error_bar_and_warns(capsys):
-    summary = jobs.execute(_pour_spec(), None, progress=False)
+    # 60 spheres: a bed over 6 d deep, so that its bulk region (3 d + 2 d margins and 1 d of bulk,
+    # the rule of hsjax analyze) is defined and the expected under-read of its bulk phi too
+    summary = jobs.execute(_pour_spec(n=60), None, progress=False)
     pour = summary["protocols"][0]
     assert pour["converged"] == [False] and pour["stopped_by"] == ["pass cap"]
     drift = pour["last_window_drift"][0]
@@ -144,11 +146,11 @@ def test_plan_predicts_the_error_of_a_bulk_pressure_run():
     computes both and asserts that ln 2 is more than 3 combined standard deviations, so a correct
     implementation fails it with probability < 0.3 %."""
     spec = _bulk_spec()
-    result = estimates.plan(spec, target_error=0.08, pilot_replicas=4, pilot_sweeps=300)
+    result = planning.plan(spec, target_error=0.08, pilot_replicas=4, pilot_sweeps=300)
     assert result["quantity"] == "sampled_compressibility_factor"
     best = result["recommended"]
     assert best is not None and best["meets_target"] and best["replicas"] >= 2
-    run_spec = dataclasses.replace(estimates.plan_spec(spec, best, result["mode"]), seed=spec.seed + 1000)
+    run_spec = dataclasses.replace(planning.plan_spec(spec, best, result["mode"]), seed=spec.seed + 1000)
     summary = jobs.execute(run_spec, None, progress=False)
     achieved = summary["estimates"]["quantities"]["sampled_compressibility_factor"]
     pilot = result["pilot"]["estimate"]
@@ -174,13 +176,13 @@ def test_plan_predicts_the_error_of_a_pour():
     it above 0.95 before checking the factor."""
     spec = _pour_spec(n=40, max_sweeps=20_000, window=200, tolerance=2e-3, seed=5)
     pilot_r = 12
-    result = estimates.plan(spec, target_error=0.004, pilot_replicas=pilot_r)
+    result = planning.plan(spec, target_error=0.004, pilot_replicas=pilot_r)
     best = result["recommended"]
     assert best is not None and best["meets_target"]
     r_f = best["replicas"]
     coverage = stats.f.cdf(4.0, r_f - 1, pilot_r - 1) - stats.f.cdf(0.25, r_f - 1, pilot_r - 1)
     assert coverage > 0.95, (coverage, r_f)
-    run_spec = dataclasses.replace(estimates.plan_spec(spec, best, result["mode"]), seed=spec.seed + 1000)
+    run_spec = dataclasses.replace(planning.plan_spec(spec, best, result["mode"]), seed=spec.seed + 1000)
     summary = jobs.execute(run_spec, None, progress=False)
     achieved = summary["estimates"]["quantities"][result["quantity"]]
     ratio = achieved["stderr"] / best["predicted_error"]

@@ -169,11 +169,12 @@ def test_grouped_scan_validation(tmp_path):
         studies.size_scan([(20, 0.5), (0, 0.3)], BOX, layout="grouped")
     with pytest.raises(CheckpointError, match="grouped size scan"):
         studies.resume_size_scan(tmp_path)
-    with pytest.raises(CheckpointError, match="no scene file"):
-        grouped_dir = tmp_path / "g"
-        grouped_dir.mkdir()
-        (grouped_dir / "run.json").write_text(json.dumps(dict(study=dict(kind="size_scan", layout="grouped"))))
-        jobs.resume(grouped_dir, replicas=2)
+    grouped_dir = tmp_path / "g"
+    grouped_dir.mkdir()
+    (grouped_dir / "run.json").write_text(json.dumps(dict(study=dict(kind="size_scan", layout="grouped"))))
+    with pytest.raises(CheckpointError, match="resume it with hsjax.studies.resume_size_scan"):
+        jobs.resume(grouped_dir)  # the runner resumes single jobs; the study resumes its jobs
+    assert main(["run", "--resume", str(grouped_dir), "--replicas", "2", "--no-progress"]) == 2
 
 
 def test_scan_command_grouped(tmp_path, capsys):

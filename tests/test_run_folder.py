@@ -220,8 +220,9 @@ def test_grouped_scan_overwrite_removes_the_old_systems(tmp_path):
     final = outputs.read_final(out / "final.npz")
     assert final["diameters"].shape == (1, 10) and np.allclose(final["diameters"], 0.5)
     assert final["labels"] == ["N = 10, d = 0.5"] and final["groups"].tolist() == [0]
+    # a 10-sphere bed has no bulk region: the per-system statistics are null, with the reason
     table = _strict_json(out / "summary.json")["size_scan"][0]["bulk_packing_fraction"]
-    assert table["std"] is None and "one member" in table["note"]
+    assert table["mean"] is None and table["std"] is None and table["note"] == "no member has a defined value"
 
 
 def test_a_hard_killed_runs_staging_is_cleared(tmp_path):

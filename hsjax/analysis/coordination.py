@@ -26,7 +26,7 @@ import numpy as np
 from ._inputs import prepare_packings
 from ._parallel import for_each_member
 from .neighbours import neighbour_pairs
-from .packing import _regions
+from .packing import region_bounds
 
 __all__ = ["Coordination", "coordination_numbers", "find_rattlers", "THESIS_TOLERANCES"]
 
@@ -149,7 +149,7 @@ def coordination_numbers(
         raise ValueError(f"tolerances: expected positive numbers, got {tolerances!r}")
     if int(min_contacts) != min_contacts or min_contacts < 1:
         raise ValueError(f"min_contacts: expected a positive integer, got {min_contacts!r}")
-    lower, upper, _ = _regions(packings, z_range, floor_margin, top_margin)
+    lower, upper, _ = region_bounds(packings, z_range, floor_margin, top_margin)
     num_members, num_slots, num_tol = packings.num_members, packings.num_slots, len(tolerances)
     counts = np.full((num_members, num_tol, num_slots), -1)
     rattler = np.zeros((num_members, num_tol, num_slots), dtype=bool)

@@ -30,7 +30,7 @@ import numpy as np
 from ._inputs import check_positive, prepare_packings
 from ._parallel import for_each_member
 from .neighbours import k_nearest_neighbours, neighbour_pairs
-from .packing import _regions
+from .packing import region_bounds
 
 __all__ = ["Steinhardt", "steinhardt_order", "spherical_harmonics"]
 
@@ -174,7 +174,7 @@ def steinhardt_order(
             raise ValueError(f"num_neighbours: expected a positive integer, got {num_neighbours!r}")
     else:
         cutoff = check_positive(cutoff, "cutoff") * packings.reference_diameter
-    lower, upper, _ = _regions(packings, z_range, floor_margin, top_margin)
+    lower, upper, _ = region_bounds(packings, z_range, floor_margin, top_margin)
     num_members, num_slots, num_degrees = packings.num_members, packings.num_slots, len(degrees)
     per_sphere = np.full((num_members, num_degrees, num_slots), np.nan)
     averaged = np.full((num_members, num_degrees, num_slots), np.nan)

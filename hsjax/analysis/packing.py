@@ -137,7 +137,7 @@ def bed_top_height(
     return packings.unbatch(_bed_tops(packings, column_width))
 
 
-def _regions(packings: Packings, z_range, floor_margin, top_margin, column_width=2.0):
+def region_bounds(packings: Packings, z_range, floor_margin, top_margin, column_width=2.0):
     """(B,) lower and upper faces and (B,) bed tops of the analysed height region."""
     tops = _bed_tops(packings, column_width)
     d = packings.reference_diameter
@@ -210,7 +210,7 @@ def bulk_region(
         ``(z_lo, z_hi)`` [length], each a float or ``(B,)`` array.
     """
     packings = prepare_packings(positions, diameters, box, periodic, active, reference_diameter)
-    lower, upper, _ = _regions(packings, z_range, floor_margin, top_margin)
+    lower, upper, _ = region_bounds(packings, z_range, floor_margin, top_margin)
     return packings.unbatch(lower), packings.unbatch(upper)
 
 
@@ -408,7 +408,7 @@ def bulk_packing_fraction(
         0.523599
     """
     packings = prepare_packings(positions, diameters, box, periodic, active, reference_diameter)
-    lower, upper, tops = _regions(packings, z_range, floor_margin, top_margin)
+    lower, upper, tops = region_bounds(packings, z_range, floor_margin, top_margin)
     volume = _volume_in_slabs(packings, lower[:, None], upper[:, None])[:, 0]
     region_volume = packings.box[0] * packings.box[1] * (upper - lower)
     u = packings.unbatch

@@ -47,7 +47,7 @@ from ._inputs import check_positive, prepare_packings
 from ._parallel import for_each_member
 from .geometry import sphere_slab_volume
 from .neighbours import cumulative_pair_counts
-from .packing import _regions
+from .packing import region_bounds
 
 __all__ = [
     "RadialDistribution",
@@ -131,7 +131,7 @@ def radial_distribution(
         raise ValueError(f"r_min: expected 0 <= r_min < r_max, got {r_min / d} d")
     num_bins = max(1, int(round((r_max - r_min) / width)))
     edges = r_min + (r_max - r_min) * np.arange(num_bins + 1) / num_bins
-    lower, upper, _ = _regions(packings, z_range, floor_margin, top_margin)
+    lower, upper, _ = region_bounds(packings, z_range, floor_margin, top_margin)
     box_array = packings.box
     full_box = packings.periodic[2] and lower[0] <= 0 and upper[0] >= box_array[2]
     shell_volume = 4.0 / 3.0 * np.pi * np.diff(edges**3)

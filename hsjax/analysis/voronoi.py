@@ -29,7 +29,7 @@ import numpy as np
 from ._inputs import prepare_packings
 from ._parallel import for_each_member
 from .geometry import sphere_volume
-from .packing import _regions
+from .packing import region_bounds
 
 __all__ = ["VoronoiCells", "voronoi_cells"]
 
@@ -156,7 +156,7 @@ def voronoi_cells(
     )
     if backend == "freud" and not all(packings.periodic):
         raise ValueError("backend: freud's Voronoi needs a fully periodic box; use 'pyvoro'")
-    lower, upper, _ = _regions(packings, z_range, floor_margin, top_margin)
+    lower, upper, _ = region_bounds(packings, z_range, floor_margin, top_margin)
     num_members, num_slots = packings.num_members, packings.num_slots
     volume = np.full((num_members, num_slots), np.nan)
     num_faces = np.full((num_members, num_slots), -1)
