@@ -283,9 +283,16 @@ def _bed_rows(sm, ref):
         ("local q6 (12 neighbours) / global Q6", "–",
          f"{fmt(sm.get('order/q6_local'))} / {fmt(sm.get('order/Q6_global'))}"),
         ("bed top [in]", ref["top"], fmt(sm.get("bed_top"))),
-        ("float64 recheck: smallest gap r/d - 1; overlapping spheres", "≥ 0; 0",
-         f"{fmt(sm.get('checks/min_gap'), 7)}; {fmt(sm.get('checks/overlapping_spheres'), 0)}"),
+        ("float64 recheck: smallest gap r/d - 1; overlaps", "≥ 0; 0",
+         f"{fmt(sm.get('checks/min_gap'), 7)}; {fmt(overlaps(sm), 0)}"),
     ]
+
+
+def overlaps(summary):
+    """The float64 overlap count of a thesis summary: overlapping pairs
+    (:func:`hsjax.initial.check_configuration`), or in results stored before that, overlapping
+    spheres (zero exactly when there is no overlapping pair)."""
+    return summary.get("checks/overlapping_pairs", summary.get("checks/overlapping_spheres"))
 
 
 def _first(stat):
@@ -446,7 +453,7 @@ def report(data, made, fig_dir: Path, report_path: Path, results: Path, rebuilt:
                 ("coordination at 1.05 d", fmt(fa["coordination/1.05/mean"], 2), fmt(fn["coordination/1.05/mean"], 2)),
                 ("Voronoi φ (cells inside the bed)", fmt(fa.get("voronoi/region_packing_fraction")),
                  fmt(fn.get("voronoi/region_packing_fraction"))),
-                ("float64 overlapping spheres", fmt(fa["checks/overlapping_spheres"], 0), fmt(fn["checks/overlapping_spheres"], 0)),
+                ("float64 overlaps", fmt(overlaps(fa), 0), fmt(overlaps(fn), 0)),
             ]), ""]
         lines = []
         for box in anneal["boxes"]:
@@ -532,7 +539,7 @@ def report(data, made, fig_dir: Path, report_path: Path, results: Path, rebuilt:
           "is reported here only for completeness.",
           "- **NN distances and float32.** The thesis's C.9 bins are 2e-6 d. The default hsjax sampler is float32, whose "
           "coordinate spacing (~1e-7 in at 1-3 in, ~1e-6 d) is comparable; `--float64` runs the sampler in double "
-          "precision. The float64 recheck of every final bed (smallest gap, overlapping spheres) is in the tables.",
+          "precision. The float64 recheck of every final bed (smallest gap, overlapping pairs) is in the tables.",
           "- **Shake coordination.** The thesis quotes 6.33 (abstract), 6.55 (Sec. 4.1, C.2) and 6.46 (Sec. 4.5) for the "
           "shaken bed; the pour's 5.97 vs 5.91. They come from different runs and (for 6.46) an unstated tolerance.",
           "- **Annealing box.** L = 4 d exactly: a 4 × 4 square layer fits the periodic cell, so the thesis's 0.617-0.618 "

@@ -9,6 +9,10 @@ from random insertion. Two groups of ``--replicas`` members run as one ensemble:
 * **not annealed**: athermal (T* = 0, the thesis's beta = 1e30) for the same number of passes;
   its density is also recorded at 550k x scale passes, the thesis's comparison point (0.565).
 
+Each box is one library schedule sweep (:func:`hsjax.studies.schedule_sweep`: random insertion
+and member streams from ``--seed``) with its run folder ``<out>/runs/thesis_anneal_<box label>``
+(``hsjax analyze`` reads it); the beds at the stage ends are taken between chunks.
+
 The packing density is recorded at the end of every stage. The thesis does not say how it
 measured it; here it is the whole-bed fraction (solid volume below the measured bed top over
 Lx Ly top; the 3 d / 2 d bulk margins do not fit a 3.7 d bed), the core fraction (1 d above the
@@ -37,7 +41,7 @@ import time
 import numpy as np
 import thesis_common as tc
 
-from hsjax import initial, protocols, run, schedules
+from hsjax import outputs, schedules, studies
 from hsjax.scene import Scene
 
 REDUCED = {"replicas": 4, "scale": 0.01}
@@ -54,7 +58,9 @@ def parser():
     return p
 
 
-def anneal_box(label, n, floor, s, seed):
+def anneal_box(label, n, floor, s, seed, out):
+    """One box's annealed and not-annealed groups as one schedule sweep into its run folder;
+    the stage-end packing fractions, the final analyses and the density profiles."""
     scene = Scene.create(n, (floor, floor, 5.0), D, thermal=True, max_move=D / 6.0, temperature=0.0)
     sched = schedules.thesis(scale=s["scale"])
     total = sched.num_sweeps
@@ -65,20 +71,22 @@ def anneal_box(label, n, floor, s, seed):
     chunk = min(500, math.gcd(*marks))
     quench = schedules.constant(0.0, total)
     r = s["replicas"]
-    starts = np.stack([initial.random_insertion(scene, 1000 * seed + b + (n << 8)) for b in range(2 * r)])
-    ens = run.make_ensemble(scene, starts, seed=seed + n)
     diam = np.asarray(scene.diameters, np.float64)
     box = np.asarray(scene.box, np.float64)
     recorded = {}
 
-    def callback(e, done, infos, m):
-        if done in marks:
-            recorded[done] = np.asarray(e.state.positions, np.float64)
+    def record_stage_ends(job):
+        # every mark is a multiple of the chunk, so each falls on a chunk's end
+        if job.done in marks:
+            recorded[job.done] = np.asarray(job.ens.state.positions, np.float64)
 
+    folder = tc.run_folder(out, f"thesis_anneal_{label}")
     t = time.perf_counter()
-    res = protocols.anneal(ens, [sched, quench], chunk=chunk, callback=callback)
+    # members k r ... k r + r - 1 follow schedule k: the first r are annealed, the next r not
+    studies.schedule_sweep(scene, [sched, quench], replicas=r, seed=seed, chunk=chunk, out_dir=str(folder),
+                           chunk_hook=record_stage_ends, overwrite=True)
     wall = time.perf_counter() - t
-    pos = np.asarray(res.run.ensemble.state.positions, np.float64)
+    pos = outputs.read_final(folder / "final.npz")["positions"]
     recorded[total] = pos
     stages = []
     for mark in marks:
@@ -105,7 +113,8 @@ def anneal_box(label, n, floor, s, seed):
         profiles[key] = {"z_over_d": prof.centres / D, "phi": np.nanmean(prof.packing_fraction, axis=0)}
     return {"label": label, "n": n, "floor": floor, "floor_over_d": floor / D, "passes": total,
                 "stage_ends": stage_ends, "comparison_passes": compare, "stages": stages, "final": final,
-                "profiles": profiles, "wall_time_s": {"anneal_s": wall, "analysis_s": time.perf_counter() - t}}
+                "profiles": profiles, "run_folder": str(folder),
+                "wall_time_s": {"anneal_s": wall, "analysis_s": time.perf_counter() - t}}
 
 
 def main(argv=None) -> dict:
@@ -119,11 +128,11 @@ def main(argv=None) -> dict:
         s["scale"] = float(args.scale)
     timer = tc.Timer()
     boxes = BOXES[:1] if args.no_control else BOXES
-    out = [anneal_box(label, n, floor, s, args.seed) for label, n, floor in boxes]
+    out = [anneal_box(label, n, floor, s, args.seed, args.out) for label, n, floor in boxes]
     payload = {"study": "thesis_anneal", "form": tc.form_label(args.reduced, s, REDUCED, FULL), "settings": s,
                    "seed": args.seed, "diameter": D, "boxes": out,
                    "wall_time_s": dict(total=timer.total(), **{b["label"]: b["wall_time_s"] for b in out},
-                                    note="each box's anneal_s includes its jit compilation"),
+                                    note="each box's anneal_s includes its insertion, jit compilation and run folder's outputs"),
                    "machine": tc.machine_info(), "command": tc.command_line()}
     path = tc.write_json(args.out, "thesis_anneal.json", payload)
     for b in out:

@@ -1,9 +1,18 @@
 """Shared helpers of the thesis-reproduction studies (``experiments/thesis_*.py``).
 
 The studies reproduce Park (1990) side by side with the thesis's numbers (Park 1990, Sec. 4 and Appendix C).
-Each script pours / shakes / anneals an ensemble of ``--replicas`` independent packings in one
-jitted call, analyses every replica with :mod:`hsjax.analysis`, and writes a JSON file (plus CSV
-tables) into ``--out`` (default ``experiments/results/thesis``). ``make_report.py`` reads them.
+Each script pours / shakes / anneals an ensemble of ``--replicas`` independent packings through
+the library's job runner (:func:`hsjax.jobs.execute`, :func:`hsjax.jobs.run_job`,
+:func:`hsjax.studies.size_scan`, :func:`hsjax.studies.schedule_sweep`), which writes a standard
+run folder under ``--out``/runs (``hsjax analyze`` reads it), then analyses every replica with
+:mod:`hsjax.analysis` in the thesis's table layout and writes a JSON file (plus CSV tables) into
+``--out`` (default ``experiments/results/thesis``). ``make_report.py`` reads them.
+
+Nothing here re-implements the library: replica statistics are
+:func:`hsjax.studies.group_statistics`, the overlap recheck is
+:func:`hsjax.initial.check_configuration`, JSON goes through :func:`hsjax.io.write_json` (strict
+JSON, NaN as null), and the height regions are those of ``hsjax analyze``
+(:func:`hsjax.analysis.analysis_regions`). What stays here is the thesis's layout of the tables.
 
 Conventions: z is vertical (the thesis's y); lengths are in inches, as the thesis (d = 0.3 in for
 the pour); ratios are in units of d. "Spread" is the sample standard deviation (ddof 1) over
@@ -13,13 +22,12 @@ replicas; with one replica it is null.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
 import sys
 import time
-import warnings
+import types
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +36,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # run as `python3 experiments/thesis_pour.py` from anywhere
     sys.path.insert(0, str(REPO))
 
-from hsjax import analysis as an
+from hsjax import analysis as an  # noqa: E402 (after the sys.path line above)
+from hsjax import initial, io, studies  # noqa: E402
 
 DEFAULT_OUT = REPO / "experiments" / "results" / "thesis"
 
@@ -66,41 +75,50 @@ def form_label(reduced: bool, used: dict, reduced_settings: dict, full_settings:
 
 
 # ----------------------------------------------------------------------------- statistics
+def _one_group(values) -> dict:
+    """The library's replica statistics of ``values`` (one group; None and NaN left out)."""
+    flat = [np.nan if v is None else v for v in np.ravel(np.asarray(values, dtype=object))]
+    return studies.group_statistics(flat, np.zeros(len(flat), np.int64), 1)[0]
+
+
 def spread(values) -> dict:
-    """Mean, sample std (ddof 1) and range over replicas, NaN/None ignored."""
-    v = np.asarray([np.nan if x is None else x for x in np.ravel(values)], np.float64)
-    v = v[np.isfinite(v)]
-    if not len(v):
-        return {"mean": None, "spread": None, "min": None, "max": None, "n": 0}
-    return {"mean": float(v.mean()), "spread": float(v.std(ddof=1)) if len(v) > 1 else None,
-                "min": float(v.min()), "max": float(v.max()), "n": int(len(v))}
+    """Mean, sample std (ddof 1) and range over replicas, NaN/None ignored.
+
+    The statistics are :func:`hsjax.studies.group_statistics`'s; this only renames them to the
+    keys of the thesis tables (``spread`` for the std, ``n`` for the count, plus ``min`` /
+    ``max``), which the stored results and ``make_report.py`` read.
+    """
+    st = _one_group(values)
+    v = st["values"]
+    return {"mean": st["mean"], "spread": st["std"], "min": min(v) if v else None,
+            "max": max(v) if v else None, "n": st["count"]}
 
 
 def elementwise(rows) -> dict:
-    """Mean and spread of equal-length lists over replicas (NaN-aware)."""
-    a = np.asarray([[np.nan if x is None else x for x in r] for r in rows], np.float64)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        mean = np.nanmean(a, axis=0)
-        std = np.nanstd(a, axis=0, ddof=1) if a.shape[0] > 1 else np.full(a.shape[1], np.nan)
-    return {"mean": clean(mean), "spread": clean(std), "n": int(a.shape[0])}
+    """Mean and spread of equal-length lists over replicas, entry by entry (NaN/None ignored),
+    by :func:`hsjax.studies.group_statistics` per entry."""
+    table = np.asarray([[np.nan if x is None else x for x in r] for r in rows], np.float64)
+    columns = [_one_group(table[:, j]) for j in range(table.shape[1])]
+    return {"mean": [c["mean"] for c in columns], "spread": [c["std"] for c in columns],
+            "n": int(table.shape[0])}
 
 
-def clean(value):
-    """JSON-ready copy: arrays to lists, NaN/inf to None, numpy scalars to Python."""
-    if isinstance(value, dict):
-        return {str(k): clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [clean(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return clean(value.tolist())
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        return float(value) if math.isfinite(float(value)) else None
-    return value
+def replica_stats(values) -> dict:
+    """Mean, sample standard deviation, standard error and count of the defined ``values``
+    (:func:`hsjax.studies.group_statistics`, keys ``mean``, ``std``, ``sem``, ``count``).
+
+    An undefined statistic is NaN here, not None: the callers' tables and plots do arithmetic
+    on them (NaN propagates); their JSON files still hold null (:func:`hsjax.io.write_json`).
+    """
+    st = _one_group(values)
+    return {key: math.nan if st[key] is None else st[key] for key in ("mean", "std", "sem", "count")}
+
+
+def format_stat(st, digits=3) -> str:
+    """``mean ± sem`` of a :func:`replica_stats` dict (``n/a`` without finite values)."""
+    if not math.isfinite(st["mean"]):
+        return "n/a"
+    return f"{st['mean']:.{digits}f} ± {st['sem']:.{digits}f}" if math.isfinite(st["sem"]) else f"{st['mean']:.{digits}f}"
 
 
 # ----------------------------------------------------------------------------- machine / output
@@ -117,22 +135,6 @@ def machine_info() -> dict:
                 "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
 
-def replica_stats(values) -> dict:
-    """Mean, sample standard deviation, standard error and count of the finite ``values``."""
-    v = np.asarray(values, np.float64)
-    v = v[np.isfinite(v)]
-    std = float(np.std(v, ddof=1)) if len(v) > 1 else math.nan
-    return dict(mean=float(np.mean(v)) if len(v) else math.nan, std=std,
-                sem=std / math.sqrt(len(v)) if len(v) > 1 else math.nan, count=len(v))
-
-
-def format_stat(st, digits=3) -> str:
-    """``mean ± sem`` of a :func:`replica_stats` dict (``n/a`` without finite values)."""
-    if not math.isfinite(st["mean"]):
-        return "n/a"
-    return f"{st['mean']:.{digits}f} ± {st['sem']:.{digits}f}" if math.isfinite(st["sem"]) else f"{st['mean']:.{digits}f}"
-
-
 def load_average() -> list:
     """The 1, 5 and 15 minute load averages ([] where the platform has none)."""
     try:
@@ -146,11 +148,20 @@ def command_line() -> str:
 
 
 def write_json(out_dir: Path, name: str, payload: dict) -> Path:
+    """``payload`` as ``out_dir/name`` by :func:`hsjax.io.write_json` (strict JSON, NaN as
+    null, atomic); the folder is created first."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / name
-    path.write_text(json.dumps(clean(payload), indent=1))
+    io.write_json(path, payload)
     return path
+
+
+def run_folder(out_dir: Path, name: str) -> Path:
+    """Where a study writes its library run folder: ``<out>/runs/<name>`` (``hsjax analyze``
+    reads it). The study's own outputs beside it are rewritten on every run, so its run folder
+    is too (the callers pass ``overwrite=True``)."""
+    return Path(out_dir) / "runs" / name
 
 
 def write_csv(path: Path, columns: dict):
@@ -161,21 +172,24 @@ def write_csv(path: Path, columns: dict):
 
 # ----------------------------------------------------------------------------- checks
 def overlap_check(positions, diameters, box, periodic=(True, True, False), active=None) -> dict:
-    """Float64 recheck of every packing: overlapping pairs and centres below the floor.
+    """Float64 recheck of every packing by :func:`hsjax.initial.check_configuration`, member by
+    member over its active spheres (a slab with a free top: the thesis's scenes have no ceiling).
 
-    Uses the float64 nearest-neighbour search of :mod:`hsjax.analysis` (the nearest partner over
-    all spheres and periodic images): a packing has an overlap iff some sphere's nearest
-    neighbour is closer than contact, so ``min_gap = min(r / d_ij) - 1 >= 0`` is the test.
+    Returns (B,) lists: ``min_gap`` (smallest ``r / d_ij - 1``; >= 0 means no overlap),
+    ``overlapping_pairs`` and ``centres_outside_walls`` (centres past the floor or a wall).
     """
     pos = np.asarray(positions, np.float64)
     diam = np.broadcast_to(np.asarray(diameters, np.float64), pos.shape[:2])
     act = np.ones(pos.shape[:2], bool) if active is None else np.broadcast_to(active, pos.shape[:2])
-    nn = an.nearest_neighbours(pos, diam, box, periodic, act)
-    ratio = np.where(act, nn.ratio, np.inf)
-    below = np.sum(act & (pos[..., 2] < 0.5 * diam - 1e-12), axis=1)
-    return {"min_gap": clean(np.min(ratio, axis=1) - 1.0),
-                "overlapping_spheres": clean(np.sum(ratio < 1.0, axis=1)),
-                "centres_below_floor": clean(below)}
+    out = {"min_gap": [], "overlapping_pairs": [], "centres_outside_walls": []}
+    for p, d, a in zip(pos, diam, act):
+        view = types.SimpleNamespace(diameters=d[a], box=box, periodic=tuple(periodic), has_ceiling=False,
+                                     ceiling_height=None)
+        check = initial.check_configuration(view, p[a])
+        out["min_gap"].append(check["min_gap"])
+        out["overlapping_pairs"].append(check["overlaps"])
+        out["centres_outside_walls"].append(check["outside"])
+    return out
 
 
 # ----------------------------------------------------------------------------- analysis
@@ -187,17 +201,18 @@ def _try(fn, *args, **kwargs):
 
 
 def bed_packing_fraction(positions, diameters, box, periodic=(True, True, False), active=None):
-    """(B,) solid volume below the measured bed top over ``Lx Ly top`` (whole-bed fraction).
+    """(B,) whole-bed packing fraction and (B,) bed tops, as ``hsjax analyze`` measures them:
+    :func:`hsjax.analysis.bulk_packing_fraction` over ``[0, top]`` with ``top`` the measured bed
+    top (solid volume below the top over ``Lx Ly top``).
 
-    Used where the bed is too thin for the 3 d / 2 d bulk margins (the 64-sphere systems): it is
-    the plane-growth fraction evaluated at the bed top.
+    Used where the bed is too thin for the 3 d / 2 d bulk margins (the 64-sphere systems).
     """
     pos = np.asarray(positions, np.float64)
     diam = np.broadcast_to(np.asarray(diameters, np.float64), pos.shape[:2])
     tops = np.atleast_1d(an.bed_top_height(pos, diam, box, periodic, active))
-    return np.array([float(an.cumulative_packing_fraction(pos[b], diam[b], box, [tops[b]], periodic,
-                                                          None if active is None else active[b])[0])
-                     for b in range(len(pos))]), tops
+    bed = np.stack([np.zeros_like(tops), tops], axis=1)
+    phi = an.bulk_packing_fraction(pos, diam, box, periodic, active, z_range=bed).packing_fraction
+    return np.atleast_1d(phi), tops
 
 
 def thesis_tables(positions, diameters, box, periodic=(True, True, False), active=None, *,
@@ -223,11 +238,18 @@ def thesis_tables(positions, diameters, box, periodic=(True, True, False), activ
     act = np.ones((batch, n), bool) if active is None else np.asarray(active, bool)
     args = (pos, diam, box, periodic, act)
     d = float(np.mean(diam[act]))
-    bulk = _try(an.bulk_packing_fraction, *args)
-    phi_bed, tops = bed_packing_fraction(*args)
-    # The central region of the coordination / g / q6 statistics: the bulk region, or the whole
-    # bed when it is too thin for the 3 d / 2 d margins.
-    region = {} if bulk is not None else {"z_range": (0.0, float(np.max(tops)) + d)}
+    # The height regions of hsjax analyze (the same function): the coordination / g / q6 /
+    # Voronoi statistics use each member's bulk region (3 d above the floor to 2 d below the
+    # top) where it fits the bed, else a region fitted to the middle of the bed; the bulk packing
+    # fraction is reported only where the bulk region fits.
+    regions = an.analysis_regions(*args)
+    tops = regions.bed_top
+    region = {"z_range": np.stack([regions.z_lo, regions.z_hi], axis=1)}
+    bulk_range = np.stack([np.full(batch, 3.0 * d), tops - 2.0 * d], axis=1)
+    bulk_range = np.where(regions.bulk_fits[:, None], bulk_range, np.stack([np.zeros(batch), tops], axis=1))
+    bulk_phi = np.where(regions.bulk_fits,
+                        an.bulk_packing_fraction(*args, z_range=bulk_range).packing_fraction, np.nan)
+    phi_bed, _ = bed_packing_fraction(*args)
     coord = an.coordination_numbers(*args, tolerances=an.THESIS_TOLERANCES, **region)
     coord_r = an.coordination_numbers(*args, tolerances=an.THESIS_TOLERANCES, remove_rattlers=True,
                                       **region)
@@ -251,8 +273,9 @@ def thesis_tables(positions, diameters, box, periodic=(True, True, False), activ
             "num_spheres": int(act[b].sum()),
             "bed_top": tops[b], "bed_top_over_d": tops[b] / d,
             "mean_height": float(np.mean(pos[b][act[b], 2])),
-            "bulk_packing_fraction": None if bulk is None else bulk.packing_fraction[b],
-            "bulk_region": None if bulk is None else [bulk.z_lo[b], bulk.z_hi[b]],
+            "bulk_packing_fraction": bulk_phi[b] if regions.bulk_fits[b] else None,
+            "bulk_region": list(bulk_range[b]) if regions.bulk_fits[b] else None,
+            "analysis_region": {"kind": str(regions.kind[b]), "z_lo": regions.z_lo[b], "z_hi": regions.z_hi[b]},
             "bed_packing_fraction": phi_bed[b],
             "plane_growth": {"heights": heights, "packing_fraction": plane,
                               "mean": float(np.mean(plane)) if len(plane) else None,
@@ -304,7 +327,7 @@ def thesis_tables(positions, diameters, box, periodic=(True, True, False), activ
             rep["spherical_growth"]["corrected"] = {
                 "radii": grow_c.radii, "packing_fraction": grow_c.packing_fraction[b],
                 "num_centres": grow_c.num_centres[b], "mean": grow_c.mean[b], "std": grow_c.std[b]}
-        reps.append(clean(rep))
+        reps.append(io.json_ready(rep))
     return {"replicas": reps, "summary": summarise(reps), "reference_diameter": d}
 
 
@@ -328,7 +351,7 @@ SCALARS = (
     "nearest_neighbours/min_over_d", "nearest_neighbours/max_over_d",
     "nearest_neighbours/corrected_bulk", "nearest_neighbours/corrected_spherical_growth_3d",
     "order/q6_local", "order/Q6_global", "order/q4_local", "checks/min_gap",
-    "checks/overlapping_spheres",
+    "checks/overlapping_pairs", "checks/centres_outside_walls",
 )
 #: Equal-length lists summarised elementwise.
 LISTS = ("coordination/1.01/percent", "coordination/1.05/percent", "coordination/1.1/percent",

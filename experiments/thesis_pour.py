@@ -3,8 +3,10 @@
 Pours ``--replicas`` independent beds of the thesis scene (:func:`hsjax.scene.thesis_scene`:
 N = 1000, d = 0.3 in, 3 x 3 in floor periodic in x and y, insertion below 5 in, delta = d/6,
 athermal) in one jitted ensemble, until each has settled (plateau criterion: the block mean of the
-mean height falls by less than ``--tolerance`` d per ``--window`` passes) or ``--max-sweeps``,
-then analyses every bed with :mod:`hsjax.analysis`:
+mean height falls by less than ``--tolerance`` d per ``--window`` passes) or ``--max-sweeps``.
+The pour is a library run (:func:`hsjax.jobs.execute`, random insertion and member streams from
+``--seed``) whose run folder is ``<out>/runs/thesis_pour`` (``hsjax analyze`` reads it). Then
+every bed is analysed with :mod:`hsjax.analysis`:
 
 * coordination at 1.01 / 1.05 / 1.10 d (C.1), with and without rattlers, next to the Voronoi
   face-neighbour count (the thesis's Sec. 5 proposal);
@@ -21,8 +23,9 @@ Forms (flags override): ``--reduced``: 2 replicas, at most 3,000 passes (a few m
 cores; not settled to the thesis's level). Full: 3 replicas, at most 415,000 passes (the
 Sec. 4.5 pour), window 2,000, tolerance 1e-4 d (hours on a CPU; meant for a GPU).
 
-Writes ``thesis_pour.json``, ``pour_positions.npz`` (the beds, read by ``thesis_shake.py``) and
-``pour_*.csv`` into ``--out``.
+Writes ``thesis_pour.json``, ``pour_positions.npz`` (the beds, read by ``thesis_shake.py``),
+``pour_*.csv`` and the run folder ``runs/thesis_pour/`` into ``--out`` (``--analyse-only`` runs
+nothing and writes no run folder).
 
 Usage::
 
@@ -38,7 +41,8 @@ from pathlib import Path
 import numpy as np
 import thesis_common as tc
 
-from hsjax import initial, protocols, run
+from hsjax import jobs, outputs
+from hsjax.config import InitSpec, ProtocolSpec, RunSpec
 from hsjax.scene import thesis_scene
 
 REDUCED = {"replicas": 2, "max_sweeps": 3_000, "window": 500, "tolerance": 2e-4}
@@ -88,17 +92,25 @@ def make_scene(args):
                         dtype="float64" if args.float64 else "float32")
 
 
-def pour_beds(scene, replicas: int, seed: int, s: dict):
-    """Random insertion of every replica, then the pour. Returns (PourResult, wall times)."""
-    t0 = time.perf_counter()
-    starts = np.stack([initial.random_insertion(scene, 1000 * seed + r) for r in range(replicas)])
-    ens = run.make_ensemble(scene, starts, seed=seed)
-    t1 = time.perf_counter()
-    chunk = min(int(s["window"]), 500)
-    poured = protocols.pour(ens, window=int(s["window"]), tolerance=float(s["tolerance"]),
-                            max_sweeps=int(s["max_sweeps"]), chunk=chunk)
-    t2 = time.perf_counter()
-    return poured, {"insertion_s": t1 - t0, "pour_s": t2 - t1}
+def pour_beds(scene, replicas: int, seed: int, s: dict, out):
+    """Random insertion of every replica, then the pour, as one library run (:func:`hsjax.jobs.execute`,
+    every draw from ``seed``) into the run folder ``<out>/runs/thesis_pour``.
+
+    Returns:
+        ``(positions (B, N, 3) float64, the pour's result of summary.json, the run summary, the
+        run folder, wall times)``.
+    """
+    folder = tc.run_folder(out, "thesis_pour")
+    pour = ProtocolSpec("pour", {"window": int(s["window"]), "tolerance": float(s["tolerance"]),
+                                 "max_sweeps": int(s["max_sweeps"]), "chunk": min(int(s["window"]), 500)})
+    spec = RunSpec(scene=scene, init=InitSpec("random", {}), protocols=[pour], seed=int(seed),
+                   replicas=int(replicas))
+    t = time.perf_counter()
+    summary = jobs.execute(spec, str(folder), progress=False, overwrite=True)
+    wall = time.perf_counter() - t
+    positions = outputs.read_final(folder / "final.npz")["positions"]
+    insertion = float(summary["init"]["seconds"])
+    return positions, summary["protocols"][0], summary, folder, {"insertion_s": insertion, "pour_s": wall - insertion}
 
 
 def main(argv=None) -> dict:
@@ -116,15 +128,17 @@ def main(argv=None) -> dict:
         return write_results(args.out, scene, pos, passes, [False] * len(pos), {}, timer,
                              {"source": str(args.analyse_only), "max_sweeps": int(args.stored_passes)},
                              form=f"stored beds ({len(pos)}), analysis only", seed=args.seed, trial_moves=0)
-    poured, times = pour_beds(scene, s["replicas"], args.seed, s)
-    pos = np.asarray(poured.run.ensemble.state.positions, np.float64)
-    return write_results(args.out, scene, pos, poured.passes, poured.converged, times, timer, s,
+    pos, poured, summary, folder, times = pour_beds(scene, s["replicas"], args.seed, s, args.out)
+    return write_results(args.out, scene, pos, poured["passes"], poured["converged"], times, timer, s,
                          form=tc.form_label(args.reduced, s, REDUCED, FULL), seed=args.seed,
-                         trial_moves=int(poured.run.trial_moves))
+                         trial_moves=int(summary["trial_moves"]), run_folder=folder)
 
 
-def write_results(out, scene, pos, passes, converged, times, timer, s, *, form, seed, trial_moves) -> dict:
-    """Analyse the poured beds ``pos`` (B, N, 3) and write thesis_pour.json, the npz and CSVs."""
+def write_results(out, scene, pos, passes, converged, times, timer, s, *, form, seed, trial_moves,
+                  run_folder=None) -> dict:
+    """Analyse the poured beds ``pos`` (B, N, 3) and write thesis_pour.json, the npz and CSVs;
+    ``run_folder``: the library run folder of the pour (recorded in the JSON; None for stored
+    beds)."""
     out = Path(out)
     diam = np.asarray(scene.diameters, np.float64)
     box = np.asarray(scene.box, np.float64)
@@ -146,8 +160,9 @@ def write_results(out, scene, pos, passes, converged, times, timer, s, *, form, 
                    "periodic": scene.periodic, "temperature": 0.0, "dtype": scene.dtype},
         seed=seed, passes=passes, converged=converged,
         wall_time_s=dict(total=timer.total(), **times,
-                         note="pour_s includes the one-time jit compilation of the sweep chunk"),
+                         note="pour_s includes the one-time jit compilation of the sweep chunk and the run folder's outputs"),
         trial_moves=trial_moves, machine=tc.machine_info(), command=tc.command_line(),
+        run_folder=None if run_folder is None else str(run_folder),
         **tables)
     path = tc.write_json(out, "thesis_pour.json", payload)
     print(f"thesis_pour: {len(pos)} replicas, passes {np.asarray(passes).tolist()}, "

@@ -6,7 +6,8 @@ call (:func:`hsjax.studies.size_scan`), ``--replicas`` members per size (the the
 3 times). ``--layout padded``: one ensemble, every member padded to 1000 slots with inactive
 spheres, each with its own diameters, step and masses; ``--layout grouped``: one unpadded
 ensemble per size, the sizes run side by side in threads; ``auto`` (default) is grouped on a CPU.
-The stored full-form results (``results/thesis_full``) were made with the padded layout.
+The stored full-form results (``results/thesis_full``) were made with the padded layout. The
+scan's run folder is ``<out>/runs/thesis_sizes`` (``hsjax analyze`` reads it: one row per size).
 
 Reported per size: the bulk packing fraction where the bed is deep enough for the 3 d / 2 d
 margins, the whole-bed fraction, the plane-growth mean over the thesis's heights (C.5 style), the
@@ -71,11 +72,13 @@ def main(argv=None) -> dict:
         tc.check_positive_int(key, s[key])
     systems = parse_systems(args.systems)
     timer = tc.Timer()
+    folder = tc.run_folder(args.out, "thesis_sizes")
     t = time.perf_counter()
     result = studies.size_scan(systems, (3.0, 3.0, 5.0), replicas=int(s["replicas"]), seed=args.seed,
                                protocols=[{"kind": "pour", "window": int(s["window"]),
                                                "tolerance": float(s["tolerance"]),
-                                               "max_sweeps": int(s["max_sweeps"])}], layout=args.layout)
+                                               "max_sweeps": int(s["max_sweeps"])}], layout=args.layout,
+                               out_dir=str(folder), overwrite=True)
     scan_s = time.perf_counter() - t
     box = result.box
     pours = [p for p in result.summary["protocols"] if p["kind"] == "pour"]
@@ -98,14 +101,15 @@ def main(argv=None) -> dict:
                          "mean_height": sm["mean_height"], "bed_top_over_d": tc.spread(
                              [r["bed_top_over_d"] for r in tables["replicas"]]),
                          "q6_local": sm["order/q6_local"], "min_gap": sm["checks/min_gap"],
-                         "overlapping_spheres": sm["checks/overlapping_spheres"],
+                         "overlapping_pairs": sm["checks/overlapping_pairs"],
                          "replicas": tables["replicas"]})
     analysis_s = time.perf_counter() - t
     payload = {"study": "thesis_sizes", "form": tc.form_label(args.reduced, s, REDUCED, FULL),
                "settings": dict(s, layout=result.layout),
                    "seed": args.seed, "systems": rows, "trial_moves": result.summary.get("trial_moves"),
+                   "run_folder": str(folder),
                    "wall_time_s": {"total": timer.total(), "size_scan_s": scan_s, "analysis_s": analysis_s,
-                                    "note": "size_scan_s includes insertion and the jit compilation"},
+                                    "note": "size_scan_s includes insertion, the jit compilation and the run folder's outputs"},
                    "machine": tc.machine_info(), "command": tc.command_line()}
     path = tc.write_json(args.out, "thesis_sizes.json", payload)
     tc.write_csv(args.out / "sizes.csv", {

@@ -18,7 +18,9 @@ Default tests (no Monte Carlo, no jit compilation; 6 s at a load average of ~4, 
 shared cores): the pour's analysis and
 output writer on the stored settled thesis bed (``experiments/results/thesis_settled_bed.npy``,
 1000 spheres after 20,000 athermal passes, from ``bench_sampler.py``), the report built from it,
-and argument validation. Marked ``slow`` (run with ``-m slow``; each compiles its own sampler
+and argument validation. The studies run through the library's job runner, so each writes a
+run folder under ``<out>/runs``; the slow tests check that those exist and that ``hsjax
+analyze`` reads the pour's. Marked ``slow`` (run with ``-m slow``; each compiles its own sampler
 programs; the anneal test took 277 s wall at a load average of ~17): the tiny pour + shake, the annealing study
 and the system-size study.
 """
@@ -50,9 +52,9 @@ Z_RANGE = (4.5, 7.5)
 
 def _sane_bed(summary, replicas, phi_range=PHI_RANGE, z_range=Z_RANGE):
     for rep in replicas:
-        assert rep["checks"]["overlapping_spheres"] == 0
+        assert rep["checks"]["overlapping_pairs"] == 0
         assert rep["checks"]["min_gap"] >= 0.0
-        assert rep["checks"]["centres_below_floor"] == 0
+        assert rep["checks"]["centres_outside_walls"] == 0
         assert phi_range[0] <= rep["bulk_packing_fraction"] <= phi_range[1]
         assert z_range[0] <= rep["coordination"]["1.05"]["mean"] <= z_range[1]
         # coordination grows with the tolerance (more partners within a wider shell)
@@ -134,6 +136,20 @@ def _check_pour_outputs(out, n):
 
 
 @pytest.mark.slow
+def test_pour_run_folder_is_analysable(poured):
+    # the pour is a library run: its run folder is what hsjax analyze reads (exit status 0)
+    from hsjax import cli
+
+    out, payload = poured
+    folder = out / "runs" / "thesis_pour"
+    assert payload["run_folder"] == str(folder)
+    assert (folder / "final.npz").is_file() and (folder / "summary.json").is_file()
+    assert cli.main(["analyze", str(folder)]) == 0
+    analysis = json.loads((folder / "analysis" / "analysis.json").read_text())
+    assert len(analysis["members"]) == 2
+
+
+@pytest.mark.slow
 def test_shake_from_pour(poured):
     out, _pour = poured
     # a lifted bed needs hundreds of passes to resettle (downhill moves in a jammed bed are rarely
@@ -141,6 +157,8 @@ def test_shake_from_pour(poured):
     payload = thesis_shake.main(TINY + ["--passes-10", "400", "--passes-12", "300", "--out", str(out)])
     assert (out / "thesis_shake.json").is_file() and (out / "shake_phi_per_cycle.csv").is_file()
     assert payload["poured_from"].endswith("pour_positions.npz")
+    for name in ("10_cycles", "12_cycles"):  # each variant is a library run with its run folder
+        assert (out / "runs" / f"thesis_shake_{name}" / "final.npz").is_file()
     for name, cycles in (("10_cycles", 10), ("12_cycles", 12)):
         v = payload["variants"][name]
         assert np.asarray(v["bulk_packing_fraction_per_cycle"]).shape == (cycles + 1, 2)
@@ -168,6 +186,8 @@ def test_bad_arguments_name_the_parameter(tmp_path):
 def test_anneal_study(tmp_path):
     payload = thesis_anneal.main(["--scale", "0.003", "--replicas", "2", "--out", str(tmp_path)])
     assert (tmp_path / "thesis_anneal.json").is_file()
+    assert all((tmp_path / "runs" / f"thesis_anneal_{label}" / "final.npz").is_file()
+               for label, _, _ in thesis_anneal.BOXES)
     for box in payload["boxes"]:
         stages = box["stages"]
         assert [s["passes"] for s in stages] == sorted(s["passes"] for s in stages)
@@ -178,7 +198,7 @@ def test_anneal_study(tmp_path):
         assert last["not_annealed"]["mean"] > 0.45
         for group in ("annealed", "not_annealed"):
             for rep in box["final"][group]["replicas"]:
-                assert rep["checks"]["overlapping_spheres"] == 0
+                assert rep["checks"]["overlapping_pairs"] == 0
                 assert 0.0 <= rep["order"]["q6_local"] <= 1.0
 
 
@@ -187,8 +207,9 @@ def test_size_study(tmp_path):
     payload = thesis_sizes.main(["--systems", "64:0.75,125:0.55", "--max-sweeps", "1500", "--replicas", "2",
                                  "--out", str(tmp_path)])
     assert (tmp_path / "thesis_sizes.json").is_file() and (tmp_path / "sizes.csv").is_file()
+    assert (tmp_path / "runs" / "thesis_sizes" / "final.npz").is_file()
     assert [r["n"] for r in payload["systems"]] == [64, 125]
     for row in payload["systems"]:
-        assert row["overlapping_spheres"]["max"] == 0
+        assert row["overlapping_pairs"]["max"] == 0
         assert PHI_RANGE[0] - 0.05 <= row["bed_packing_fraction"]["mean"] <= PHI_RANGE[1]
         assert len(row["replicas"]) == 2
