@@ -69,7 +69,7 @@ import jax
 import numpy as np
 from scipy.spatial import cKDTree
 
-from hsjax import initial, protocols, run, schedules
+from hsjax import estimates, initial, protocols, run, schedules
 from hsjax.scene import Scene, thesis_scene
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
@@ -120,11 +120,10 @@ def timed(key, warm_fn, fn):
 
 
 def mean_se(values):
-    v = np.asarray(values, np.float64)
-    v = v[np.isfinite(v)]
-    if v.size < 2:
-        return (float(v.mean()) if v.size else math.nan), math.nan
-    return float(v.mean()), float(v.std(ddof=1) / math.sqrt(v.size))
+    """``(mean, standard error)`` over replicas by :func:`hsjax.estimates.from_replicas`; NaN
+    where undefined (the callers do arithmetic on them)."""
+    est = estimates.from_replicas(values)
+    return (math.nan if est.value is None else est.value), (math.nan if est.stderr is None else est.stderr)
 
 
 # ------------------------------------------------------------------ 1. pour

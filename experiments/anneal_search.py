@@ -44,7 +44,6 @@ Outputs (``--out``, default ``experiments/results/past_thesis``): ``anneal_searc
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
@@ -57,7 +56,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 sys.path.insert(0, HERE)  # thesis_common, the experiments' shared helpers
 
-from hsjax import initial, protocols, run, schedules
+from hsjax import initial, io, protocols, run, schedules
 from hsjax.analysis import bed_top_height, bulk_packing_fraction, steinhardt_order
 from hsjax.scene import Scene
 from thesis_common import format_stat, load_average, replica_stats
@@ -461,12 +460,11 @@ def main(argv=None) -> dict:
     fig = os.path.join(args.out, "anneal_pareto.png")
     plot(result, fig)
     result["figure"] = fig
-    with open(os.path.join(args.out, "anneal_search.json"), "w") as fh:
-        json.dump(result, fh, indent=1, default=float)
+    io.write_json(os.path.join(args.out, "anneal_search.json"), result)  # strict JSON: NaN as null
     rel = os.path.relpath(fig, HERE).replace(os.sep, "/")
     with open(os.path.join(args.out, "anneal_search.md"), "w") as fh:
         fh.write(markdown(result, rel))
-    print(json.dumps(dict(best=result["best"], q6=result["q6"], wall_s=result["wall_s"]), indent=1))
+    print(io.dumps(dict(best=result["best"], q6=result["q6"], wall_s=result["wall_s"]), indent=1))
     return result
 
 

@@ -34,7 +34,6 @@ Outputs (``--out``, default ``experiments/results/past_thesis``): ``segregation.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
@@ -48,7 +47,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 sys.path.insert(0, HERE)  # thesis_common, the experiments' shared helpers
 
-from hsjax import initial, protocols, run
+from hsjax import initial, io, protocols, run
 from hsjax.analysis import bed_top_height, segregation
 from hsjax.scene import Scene
 from thesis_common import format_stat, load_average, replica_stats
@@ -365,11 +364,10 @@ def main(argv=None) -> dict:
     fig = os.path.join(args.out, "segregation.png")
     plot(result, fig)
     result["figure"] = fig
-    with open(os.path.join(args.out, "segregation.json"), "w") as fh:
-        json.dump(result, fh, indent=1, default=float)
+    io.write_json(os.path.join(args.out, "segregation.json"), result)  # strict JSON: NaN as null
     with open(os.path.join(args.out, "segregation.md"), "w") as fh:
         fh.write(markdown(result, os.path.relpath(fig, HERE).replace(os.sep, "/")))
-    print(json.dumps(dict(rise_per_cycle={a["amplitude_over_d"]: a["rise_per_cycle"] for a in result["amplitudes"]},
+    print(io.dumps(dict(rise_per_cycle={a["amplitude_over_d"]: a["rise_per_cycle"] for a in result["amplitudes"]},
                           overlaps=result["overlaps"], wall_s=result["wall_s"]), indent=1))
     return result
 
