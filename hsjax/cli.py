@@ -22,6 +22,8 @@ import argparse
 import os
 import sys
 
+from .settings import SIZE_SCAN_MAX_SWEEPS, AnnealSettings, ShakeSettings
+
 __all__ = ["build_parser", "main"]
 
 
@@ -105,8 +107,9 @@ def _positive_float(name):
 
 DEFAULT_CHECKPOINT_EVERY = 10000
 DEFAULT_TRACE_EVERY = 100
-SHAKE_CYCLE_MAX_SWEEPS = 40_000  # the thesis's cap per shake cycle
-SCAN_MAX_SWEEPS = 44_000  # a size scan's pour cap: the 1000-sphere bed needs a little over 40,000
+# The protocol flags' defaults are the settings classes' (hsjax.settings), their one home.
+SHAKE_CYCLE_MAX_SWEEPS = ShakeSettings.max_sweeps  # the thesis's cap per shake cycle
+SCAN_MAX_SWEEPS = SIZE_SCAN_MAX_SWEEPS  # a size scan's pour cap: the 1000-sphere bed needs a little over 40,000
 NEIGHBOUR_LIST_HELP = ("how trials find the spheres they may hit: a Verlet list, none (all pairs; "
                        "sequential only) or auto (all pairs for small hot or batched scenes)")
 
@@ -130,9 +133,10 @@ def _add_scene_args(parser, *, n, diameter, box, temperature=True):
 
 def _add_pour_args(parser, max_sweeps=None):
     """The settling flags. Their defaults are None so that only a flag the user gave can be
-    refused where it would not act (the library's defaults are :data:`hsjax.config.POUR_DEFAULTS`)."""
-    from .config import POUR_DEFAULTS
+    refused where it would not act (the library's defaults are :class:`hsjax.settings.PourSettings`')."""
+    from .settings import PourSettings
 
+    POUR_DEFAULTS = PourSettings.defaults()
     max_sweeps = POUR_DEFAULTS["max_sweeps"] if max_sweeps is None else max_sweeps
     parser.add_argument("--max-sweeps", type=_count("--max-sweeps"), default=None,
                         help=f"pour pass cap (default {max_sweeps})")
@@ -179,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     shake = sub.add_parser("shake", help="pour the thesis's scene, then shake it: every cycle lifts all "
                            "spheres by the amplitude and resettles them (thesis: 10 cycles, d/6)")
     _add_scene_args(shake, n=1000, diameter=0.3, box=(3.0, 3.0, 5.0))
-    shake.add_argument("--cycles", type=_count("--cycles"), default=10)
+    shake.add_argument("--cycles", type=_count("--cycles"), default=ShakeSettings.cycles)
     shake.add_argument("--amplitude", type=_setting("--amplitude", strict=True), default=1.0 / 6.0,
                        help="lift per cycle in diameters (default 1/6; the thesis used 1/6 to 1/3)")
     shake.add_argument("--passes", type=_count("--passes"), default=None,
@@ -208,7 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "own (the default schedule is thesis; 0.01: 6,800 sweeps)")
     anneal.add_argument("--quench", type=_count("--quench", low=0), default=0,
                         help="athermal sweeps appended to every schedule")
-    anneal.add_argument("--chunk", type=_count("--chunk"), default=500)
+    anneal.add_argument("--chunk", type=_count("--chunk"), default=AnnealSettings.chunk)
     _add_outputs(anneal)
 
     scan = sub.add_parser("scan", help="system sizes in one call (default the thesis's "
@@ -427,12 +431,16 @@ def _settling_options(args) -> dict:
     return {key: getattr(args, key) for key in SETTLING_FLAGS if getattr(args, key) is not None}
 
 
-def _check_settling(kind, options, **flags) -> None:
-    """:func:`hsjax.config.check_settling_keys` with the keys spelled as this command's flags."""
-    from .config import check_settling_keys
+def _protocol(kind, options, **flags):
+    """The :class:`~hsjax.config.ProtocolSpec` of ``options`` (the keys the flags gave), built
+    through its settings class (:mod:`hsjax.settings`: the scene file's rules), with the keys
+    spelled as this command's flags in messages."""
+    from .config import ProtocolSpec
+    from .settings import settings_for
 
     names = dict(SETTLING_FLAGS, **flags)
-    check_settling_keys(kind, options, name=lambda key: names.get(key, key))
+    settings = settings_for(kind).from_mapping(options, name=lambda key: names.get(key, key))
+    return ProtocolSpec(kind, settings.to_options())
 
 
 def _checkpoint_every(args) -> int:
@@ -454,15 +462,15 @@ def _scene(args, **extra):
 
 
 def _run_pour(args) -> dict:
-    from .config import POUR_DEFAULTS, InitSpec, ProtocolSpec, RunSpec
+    from .config import InitSpec, RunSpec
     from .jobs import execute
+    from .settings import PourSettings
 
     checkpoint_every = _checkpoint_every(args)
-    pour = dict(_settling_options(args),
-                max_sweeps=POUR_DEFAULTS["max_sweeps"] if args.max_sweeps is None else args.max_sweeps)
-    _check_settling("pour", pour, max_sweeps="--max-sweeps")
+    pour = _protocol("pour", dict(_settling_options(args), max_sweeps=PourSettings.max_sweeps
+                                  if args.max_sweeps is None else args.max_sweeps), max_sweeps="--max-sweeps")
     scene = _scene(args, temperature=args.temperature)
-    spec = RunSpec(scene=scene, init=InitSpec("random", {}), protocols=[ProtocolSpec("pour", pour)],
+    spec = RunSpec(scene=scene, init=InitSpec("random", {}), protocols=[pour],
                    seed=args.seed, replicas=args.replicas)
     return execute(spec, args.out, progress=not args.no_progress, checkpoint_every=checkpoint_every,
                    overwrite=args.overwrite)
@@ -475,7 +483,7 @@ def _shake_protocols(args) -> list:
     every cycle too; --max-sweeps caps the first pour, --cycle-max-sweeps each cycle. A flag that
     acts on neither is refused (for example --eps with --from and --passes).
     """
-    from .config import POUR_DEFAULTS, ProtocolSpec
+    from .settings import PourSettings
 
     settling = _settling_options(args)
     protocols = []
@@ -483,9 +491,8 @@ def _shake_protocols(args) -> list:
         # checked here, as the scene file's init.path is, before the output folder is touched
         raise ValueError(f"--from: no such file {args.start_file!r}")
     if args.start_file is None:
-        pour = dict(settling, max_sweeps=POUR_DEFAULTS["max_sweeps"] if args.max_sweeps is None else args.max_sweeps)
-        _check_settling("pour", pour, max_sweeps="--max-sweeps")
-        protocols.append(ProtocolSpec("pour", pour))
+        pour = dict(settling, max_sweeps=PourSettings.max_sweeps if args.max_sweeps is None else args.max_sweeps)
+        protocols.append(_protocol("pour", pour, max_sweeps="--max-sweeps"))
     elif args.max_sweeps is not None:
         raise ValueError("--max-sweeps: caps the pour before the first cycle, and --from starts from a packing "
                          "without one; the cap per shake cycle is --cycle-max-sweeps")
@@ -503,9 +510,9 @@ def _shake_protocols(args) -> list:
         shake["stop_when_stalled"] = True
     if args.patience is not None:
         shake["patience"] = args.patience
-    _check_settling("shake", shake, max_sweeps="--cycle-max-sweeps", passes="--passes",
-                    stop_when_stalled="--until-stalled", patience="--patience")
-    protocols.append(ProtocolSpec("shake", shake))
+    protocols.append(_protocol("shake", shake, max_sweeps="--cycle-max-sweeps", passes="--passes",
+                               stop_when_stalled="--until-stalled", patience="--patience", cycles="--cycles",
+                               amplitude="--amplitude"))
     return protocols
 
 
@@ -514,8 +521,8 @@ def _run_shake(args) -> dict:
     from .jobs import execute
 
     checkpoint_every = _checkpoint_every(args)
+    scene = _scene(args, temperature=args.temperature)  # first: the lift is --amplitude x --diameter
     protocols = _shake_protocols(args)
-    scene = _scene(args, temperature=args.temperature)
     init = InitSpec("random", {}) if args.start_file is None else InitSpec("file", {"path": args.start_file})
     spec = RunSpec(scene=scene, init=init, protocols=protocols, seed=args.seed, replicas=args.replicas)
     return execute(spec, args.out, progress=not args.no_progress, checkpoint_every=checkpoint_every,
@@ -589,13 +596,13 @@ def _run_scan(args) -> dict:
             raise ValueError(f"--systems: expected comma-separated N:d pairs, got {item!r}") from None
         if not sep:
             raise ValueError(f"--systems: expected comma-separated N:d pairs, got {item!r}")
-    pour = dict(_settling_options(args), max_sweeps=SCAN_MAX_SWEEPS if args.max_sweeps is None else args.max_sweeps)
-    _check_settling("pour", pour, max_sweeps="--max-sweeps")
+    pour = _protocol("pour", dict(_settling_options(args), max_sweeps=SCAN_MAX_SWEEPS
+                                  if args.max_sweeps is None else args.max_sweeps), max_sweeps="--max-sweeps")
     if args.workers is not None and resolve_layout(args.layout) == "padded":
         raise ValueError(f"--workers: sets the threads of the grouped layout; this scan runs padded "
                          f"(--layout {args.layout}), one ensemble in one call, so drop --workers or use "
                          "--layout grouped")
-    result = size_scan(systems, args.box, replicas=args.replicas, seed=args.seed, protocols=[dict(kind="pour", **pour)],
+    result = size_scan(systems, args.box, replicas=args.replicas, seed=args.seed, protocols=[pour],
                        temperature=args.temperature, max_move_fraction=args.max_move_fraction,
                        dtype=args.dtype, out_dir=args.out, progress=not args.no_progress,
                        checkpoint_every=checkpoint_every, layout=args.layout, workers=args.workers,

@@ -60,7 +60,6 @@ range, before anything is compiled.
 from __future__ import annotations
 
 import dataclasses
-import numbers
 import os
 from typing import List, Optional
 
@@ -70,8 +69,21 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
     import tomli as tomllib  # type: ignore
 
 from .scene import Scene, SceneError
+from .settings import (
+    CRITERION_KEYS,
+    MAX_COUNT,
+    ConfigError,
+    PourSettings,
+    _int,
+    _number,
+    check_integer,
+    check_number,
+    check_settling_keys,
+    settings_for,
+)
 
 __all__ = [
+    "CRITERION_KEYS",
     "INIT_METHODS",
     "MAX_COUNT",
     "MAX_SEED",
@@ -109,31 +121,17 @@ INIT_METHODS = {
     "layered": {"layers", "max_attempts"},
     "file": {"path"},
 }
-# One set of pour defaults for the library, the TOML contract and every command: the plateau
-# criterion (the mean height falls by less than 1e-3 d per sphere per 500-sweep window) with the
-# thesis's own cap of 40,000 passes (Park 1990, Table 3.2: passes per cycle).
-POUR_DEFAULTS = {"criterion": "plateau", "window": 500, "tolerance": 1e-3, "eps": 1e-6, "max_sweeps": 40_000}
+# The pour defaults of the library, the TOML contract and every command, from their one home
+# (hsjax.settings.PourSettings; kept here for the code that reads them as a dict).
+POUR_DEFAULTS = {k: v for k, v in PourSettings.defaults().items()
+                 if k in ("criterion", "window", "tolerance", "eps", "max_sweeps")}
 
-POUR_KEYS = {"criterion", "window", "tolerance", "eps", "max_sweeps", "fortran_mean", "chunk"}
-PROTOCOL_KINDS = {
-    "pour": POUR_KEYS,
-    "shake": POUR_KEYS | {"amplitude", "cycles", "passes", "stop_when_stalled", "min_rise", "patience"},
-    "anneal": {"schedule", "schedules", "chunk"},
-    "sample": {"sweeps", "equilibrate", "every"},
-}
+PROTOCOL_KINDS = {kind: settings_for(kind).keys() for kind in ("pour", "shake", "anneal", "sample")}
+POUR_KEYS = PROTOCOL_KINDS["pour"]
 
 
-# Sweep counts, pass caps and windows are int32 inside the jitted scan (the sweep counter and the
-# pour monitor), so a larger count would overflow after compiling instead of being refused here.
-MAX_COUNT = 2**31 - 1
 # The largest integer a TOML file can hold; jax.random.key takes any seed in [0, 2**64).
 MAX_SEED = 2**63 - 1
-# Which settling keys each pour criterion reads (the others would be accepted and ignored).
-CRITERION_KEYS = {"plateau": {"window", "tolerance"}, "thesis": {"eps", "fortran_mean"}, "passes": set()}
-
-
-class ConfigError(ValueError):
-    """Invalid scene file; the message names the key and the valid values."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -205,71 +203,14 @@ class ScanSpec:
                     layout=self.layout, workers=self.workers, max_move_fraction=self.max_move_fraction)
 
 
-def _int(key, value, low=0, high=MAX_COUNT):
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise ConfigError(f"{key}: expected an integer >= {low}, got {value!r}")
-    if value < low:
-        raise ConfigError(f"{key}: must be >= {low}, got {value}")
-    if value > high:
-        raise ConfigError(f"{key}: must be <= {high}, got {value}")
-    return int(value)
-
-
 def check_seed(key, value) -> int:
     """The seed rule of scene files and of every command's ``--seed``: an integer in [0, 2**63)."""
     return _int(key, value, low=0, high=MAX_SEED)
 
 
-def _number(key, value, low=0.0, strict=False):
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ConfigError(f"{key}: expected a number, got {value!r}")
-    value = float(value)
-    if value != value or value in (float("inf"), float("-inf")):
-        raise ConfigError(f"{key}: must be finite, got {value!r}")
-    if value < low or (strict and value == low):
-        raise ConfigError(f"{key}: must be {'>' if strict else '>='} {low:g}, got {value:g}")
-    return value
-
-
-# The validators the command line shares with the scene-file reader (one rule for both).
-check_integer = _int
-check_number = _number
-
-
-def check_settling_keys(kind: str, options: dict, name=None) -> None:
-    """Refuse settling keys that a pour or shake would accept and ignore.
-
-    A pour reads ``window`` and ``tolerance`` only under the plateau criterion, ``eps`` and
-    ``fortran_mean`` only under the thesis one, and none of them with ``criterion = "passes"``; a
-    shake with a fixed ``passes`` per cycle reads none of the settling keys, and ``patience`` and
-    ``min_rise`` act only with ``stop_when_stalled``. Shared by the scene file and the command
-    line, where ``name(key)`` spells a key as the user wrote it (``protocol[0].eps``, ``--eps``).
-
-    Raises:
-        ConfigError: naming the first ignored key and why it would be ignored.
-    """
-    name = name or (lambda key: key)
-    if kind == "shake" and "passes" in options:
-        for key in ("criterion", "window", "tolerance", "eps", "fortran_mean", "max_sweeps"):
-            if key in options:
-                raise ConfigError(f"{name(key)}: a shake with {name('passes')} runs exactly that many passes "
-                                  "per cycle and settles by no criterion, so this would be ignored; drop one "
-                                  "of the two")
-    else:
-        criterion = options.get("criterion", POUR_DEFAULTS["criterion"])
-        for key in ("window", "tolerance", "eps", "fortran_mean"):
-            if key in options and key not in CRITERION_KEYS.get(criterion, {key}):
-                users = [c for c, keys in CRITERION_KEYS.items() if key in keys]
-                raise ConfigError(f"{name(key)}: only the {users[0]!r} criterion reads it; this {kind} settles "
-                                  f"by the {criterion!r} criterion ({name('criterion')}), which would ignore it")
-    if kind == "shake" and not options.get("stop_when_stalled", False):
-        for key in ("patience", "min_rise"):
-            if key in options:
-                raise ConfigError(f"{name(key)}: acts only with {name('stop_when_stalled')} (stop a member once "
-                                  "its packing fraction stops rising); without it this would be ignored")
-
-
 def _check_protocol(index: int, entry) -> ProtocolSpec:
+    """One ``[[protocol]]`` table, mapped onto its settings class (:mod:`hsjax.settings`, where
+    every key's default and rule live)."""
     where = f"protocol[{index}]"
     if not isinstance(entry, dict):
         raise ConfigError(f"{where}: expected a table with a 'kind', got {entry!r}")
@@ -279,68 +220,8 @@ def _check_protocol(index: int, entry) -> ProtocolSpec:
     if kind not in PROTOCOL_KINDS:
         raise ConfigError(f"{where}.kind: must be one of {sorted(PROTOCOL_KINDS)}, got {kind!r}")
     options = {k: v for k, v in entry.items() if k != "kind"}
-    unknown = set(options) - PROTOCOL_KINDS[kind]
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)} for kind '{kind}'; allowed "
-                          f"{sorted(PROTOCOL_KINDS[kind])}")
-    if kind in ("pour", "shake"):
-        _check_pour_options(where, options)
-    if kind == "shake":
-        for key in ("cycles", "passes", "patience"):
-            if key in options:
-                options[key] = _int(f"{where}.{key}", options[key], low=1)
-        if "amplitude" in options:
-            options["amplitude"] = _number(f"{where}.amplitude", options["amplitude"], low=0.0, strict=True)
-        if "min_rise" in options:
-            options["min_rise"] = _number(f"{where}.min_rise", options["min_rise"], low=0.0)
-        if "stop_when_stalled" in options and not isinstance(options["stop_when_stalled"], bool):
-            raise ConfigError(f"{where}.stop_when_stalled: expected true or false, got "
-                              f"{options['stop_when_stalled']!r}")
-    if kind in ("pour", "shake"):
-        check_settling_keys(kind, options, name=lambda key: f"{where}.{key}")
-    elif kind == "anneal":
-        from . import schedules as schedules_lib
-
-        if "schedule" in options and "schedules" in options:
-            raise ConfigError(f"{where}: give either schedule (all members) or schedules (one per group), not both")
-        raw = options.pop("schedule", None)
-        raw = [raw] if raw is not None else options.pop("schedules", ["thesis"])
-        if not isinstance(raw, list) or not raw:
-            raise ConfigError(f"{where}.schedules: expected a non-empty list of schedules")
-        parsed = []
-        for k, item in enumerate(raw):
-            try:
-                parsed.append(schedules_lib.from_dict(item))
-            except schedules_lib.ScheduleError as exc:
-                raise ConfigError(f"{where}.schedules[{k}]: {exc}") from None
-        try:
-            schedules_lib.check_equal_lengths(
-                parsed, name=f"{where}.schedules",
-                hint="give each the same number of sweeps (sweeps = ..., or scale for thesis and stages)")
-        except schedules_lib.ScheduleError as exc:
-            raise ConfigError(str(exc)) from None
-        options["schedules"] = [p.to_dict() for p in parsed]
-        if "chunk" in options:
-            options["chunk"] = _int(f"{where}.chunk", options["chunk"], low=1)
-    if kind == "sample":
-        options["sweeps"] = _int(f"{where}.sweeps", options.get("sweeps", 1000), low=1)
-        options["equilibrate"] = _int(f"{where}.equilibrate", options.get("equilibrate", 0), low=0)
-        options["every"] = _int(f"{where}.every", options.get("every", 100), low=1)
-    return ProtocolSpec(kind=kind, options=options)
-
-
-def _check_pour_options(where, options):
-    criteria = ("plateau", "thesis", "passes")
-    if "criterion" in options and options["criterion"] not in criteria:
-        raise ConfigError(f"{where}.criterion: must be one of {criteria}, got {options['criterion']!r}")
-    for key in ("window", "max_sweeps", "chunk"):
-        if key in options:
-            options[key] = _int(f"{where}.{key}", options[key], low=1)
-    for key in ("tolerance", "eps"):
-        if key in options:
-            options[key] = _number(f"{where}.{key}", options[key], low=0.0)
-    if "fortran_mean" in options and not isinstance(options["fortran_mean"], bool):
-        raise ConfigError(f"{where}.fortran_mean: expected true or false, got {options['fortran_mean']!r}")
+    settings = settings_for(kind).from_mapping(options, where=where)
+    return ProtocolSpec(kind=kind, options=settings.to_options())
 
 
 def parse_config(data: dict, source: Optional[str] = None):

@@ -32,6 +32,7 @@ from . import io as io_lib
 from . import protocols as protocols_lib
 from . import rng as rng_lib
 from . import run as run_lib
+from . import settings as settings_lib
 from .config import ProtocolSpec, RunSpec, check_protocols, scene_from_dict, spec_to_dict
 
 __all__ = ["initial_positions", "execute", "run_job", "resume", "bulk_summary", "TraceRecorder",
@@ -228,8 +229,9 @@ def _differences(a, b, prefix=""):
 # ----------------------------------------------------------------------------- protocol dispatch
 def _run_protocol(kind, ens, options, *, progress, resume, on_chunk):
     """Run one protocol; returns ``(ensemble, result dict, frames, extra)``; frames are
-    ``(positions (B, N, 3), label, sweeps since the protocol's start)``."""
-    opts = dict(options)
+    ``(positions (B, N, 3), label, sweeps since the protocol's start)``. Keys the options do not
+    give take the defaults of :mod:`hsjax.settings`."""
+    opts = settings_lib.protocol_arguments(kind, options)
     if kind == "pour":
         res = protocols_lib.pour(ens, progress=progress, resume=resume, on_chunk=on_chunk, **opts)
         ens = res.run.ensemble
@@ -249,7 +251,7 @@ def _run_protocol(kind, ens, options, *, progress, resume, on_chunk):
         frames = [(res.frames[c], f"shake cycle {c + 1}", int(ends[c])) for c in range(res.cycles)]
         return ens, result, frames, None
     if kind == "anneal":
-        schedules = opts.pop("schedules", None) or [opts.pop("schedule", "thesis")]
+        schedules = opts.pop("schedules")
         res = protocols_lib.anneal(ens, schedules, progress=progress, resume=resume, on_chunk=on_chunk, **opts)
         ens = res.run.ensemble
         result = dict(kind="anneal", sweeps=int(res.temperatures.shape[0]),
@@ -259,10 +261,10 @@ def _run_protocol(kind, ens, options, *, progress, resume, on_chunk):
         return ens, result, [], None
     if kind == "sample":
         run_res, samples, sample_sweeps = protocols_lib.sample(
-            ens, opts.get("sweeps", 1000), equilibrate=opts.get("equilibrate", 0),
-            every=opts.get("every", 100), progress=progress, resume=resume, on_chunk=on_chunk)
+            ens, opts["sweeps"], equilibrate=opts["equilibrate"],
+            every=opts["every"], progress=progress, resume=resume, on_chunk=on_chunk)
         ens = run_res.ensemble
-        result = dict(kind="sample", sweeps=int(opts.get("sweeps", 1000) + opts.get("equilibrate", 0)),
+        result = dict(kind="sample", sweeps=int(opts["sweeps"] + opts["equilibrate"]),
                       samples=int(samples.shape[1]))
         frames = [(samples[:, k], "sample", int(sample_sweeps[k])) for k in range(samples.shape[1])]
         return ens, result, frames, (samples, sample_sweeps)
@@ -274,9 +276,8 @@ def _pour_convergence(ens, res, opts) -> dict:
     tolerance, what stopped it, and for a member the pass cap stopped, the expected under-read
     of its packing fraction (:func:`hsjax.estimates.pour_convergence`)."""
     from . import estimates
-    from .config import POUR_DEFAULTS
 
-    settings = dict(POUR_DEFAULTS, **{k: v for k, v in opts.items() if k in POUR_DEFAULTS})
+    settings = opts  # every pour key, defaults filled in (settings_lib.protocol_arguments)
     tolerance = None if settings["criterion"] == "passes" else float(settings["tolerance"])
 
     def plain(values):

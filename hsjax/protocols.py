@@ -59,7 +59,11 @@ import numpy as np
 
 from . import run as run_lib
 from . import schedules as schedules_lib
-from .config import POUR_DEFAULTS
+from .settings import POUR_CRITERIA, AnnealSettings, PourSettings, SampleSettings, ShakeSettings
+
+# Every default below is the settings classes' (hsjax.settings): one home for the library, the
+# scene file and the command line.
+_POUR, _SHAKE, _ANNEAL, _SAMPLE = PourSettings(), ShakeSettings(), AnnealSettings(), SampleSettings()
 
 __all__ = [
     "PourResult",
@@ -76,8 +80,6 @@ __all__ = [
     "member_packing_fractions",
     "merge_runs",
 ]
-
-POUR_CRITERIA = ("plateau", "thesis", "passes")
 
 
 class PourMonitorState(NamedTuple):
@@ -103,8 +105,8 @@ class PourMonitorState(NamedTuple):
     num_spheres: jax.Array  # active spheres per member (the plateau's "per sphere")
 
 
-def _init(batch, *, dtype, initial_energy=0.0, window=500, tolerance=2e-4, eps=1e-6,
-          max_sweeps=100_000, num_spheres=1.0, converged=False):
+def _init(batch, *, dtype, window, tolerance, eps, max_sweeps, initial_energy=0.0, num_spheres=1.0,
+          converged=False):
     def vec(value, kind):
         return jnp.broadcast_to(jnp.asarray(value, kind), (batch,))
 
@@ -193,9 +195,9 @@ def _check_number(name, value):
     return arr
 
 
-def pour_monitor(scene, *, criterion=POUR_DEFAULTS["criterion"], window=POUR_DEFAULTS["window"],
-                 tolerance=POUR_DEFAULTS["tolerance"], eps=POUR_DEFAULTS["eps"], fortran_mean=False,
-                 max_sweeps=POUR_DEFAULTS["max_sweeps"], initial_energy=None, batch=1,
+def pour_monitor(scene, *, criterion=_POUR.criterion, window=_POUR.window,
+                 tolerance=_POUR.tolerance, eps=_POUR.eps, fortran_mean=_POUR.fortran_mean,
+                 max_sweeps=_POUR.max_sweeps, initial_energy=None, batch=1,
                  num_spheres=None, converged=None):
     """Build the in-scan convergence monitor and its initial state.
 
@@ -382,9 +384,9 @@ class _WindowMeans:
         return (self.last[1] - self.last[2]) / n, (self.last[0] - self.last[1]) / n
 
 
-def pour(ens: run_lib.Ensemble, *, criterion=POUR_DEFAULTS["criterion"], window=POUR_DEFAULTS["window"],
-         tolerance=POUR_DEFAULTS["tolerance"], eps=POUR_DEFAULTS["eps"], fortran_mean=False,
-         max_sweeps=POUR_DEFAULTS["max_sweeps"], chunk=None, progress=False, callback=None,
+def pour(ens: run_lib.Ensemble, *, criterion=_POUR.criterion, window=_POUR.window,
+         tolerance=_POUR.tolerance, eps=_POUR.eps, fortran_mean=_POUR.fortran_mean,
+         max_sweeps=_POUR.max_sweeps, chunk=None, progress=False, callback=None,
          warmup=False, resume=None, on_chunk=None) -> PourResult:
     """Settle every member until its convergence criterion fires (or ``max_sweeps``).
 
@@ -502,11 +504,13 @@ class ShakeResult:
 _SHAKE_RECORDS = ("passes", "lifted_energy", "energy", "packing_fraction", "shaken", "frames", "sweeps")
 
 
-def shake(ens: run_lib.Ensemble, *, amplitude=None, cycles: int = 10, passes: Optional[int] = None,
-          criterion=POUR_DEFAULTS["criterion"], window=POUR_DEFAULTS["window"],
-          tolerance=POUR_DEFAULTS["tolerance"], eps=POUR_DEFAULTS["eps"], fortran_mean=False,
-          max_sweeps=POUR_DEFAULTS["max_sweeps"], stop_when_stalled: bool = False, min_rise: float = 0.0,
-          patience: int = 1, chunk=None, progress=False, callback=None, resume=None,
+def shake(ens: run_lib.Ensemble, *, amplitude=_SHAKE.amplitude, cycles: int = _SHAKE.cycles,
+          passes: Optional[int] = _SHAKE.passes,
+          criterion=_POUR.criterion, window=_POUR.window,
+          tolerance=_POUR.tolerance, eps=_POUR.eps, fortran_mean=_POUR.fortran_mean,
+          max_sweeps=_POUR.max_sweeps, stop_when_stalled: bool = _SHAKE.stop_when_stalled,
+          min_rise: float = _SHAKE.min_rise, patience: int = _SHAKE.patience, chunk=None, progress=False,
+          callback=None, resume=None,
           on_chunk=None, packing_options: Optional[dict] = None) -> ShakeResult:
     """Tap the packings: lift every active sphere by ``amplitude``, resettle, repeat.
 
@@ -682,7 +686,7 @@ def schedule_members(batch: int, num_schedules: int, members=None) -> np.ndarray
     return np.repeat(np.arange(num_schedules), batch // num_schedules)
 
 
-def anneal(ens: run_lib.Ensemble, schedules, *, members=None, chunk: int = 500, progress=False,
+def anneal(ens: run_lib.Ensemble, schedules, *, members=None, chunk: int = _ANNEAL.chunk, progress=False,
            callback=None, resume=None, on_chunk=None) -> AnnealResult:
     """Run every member along its temperature schedule.
 
@@ -737,7 +741,8 @@ def anneal(ens: run_lib.Ensemble, schedules, *, members=None, chunk: int = 500, 
 
 
 # ----------------------------------------------------------------------------- sample
-def sample(ens: run_lib.Ensemble, sweeps: int, *, equilibrate: int = 0, every: int = 100,
+def sample(ens: run_lib.Ensemble, sweeps: int, *, equilibrate: int = _SAMPLE.equilibrate,
+           every: int = _SAMPLE.every,
            progress=False, callback=None, resume=None, on_chunk=None):
     """Equilibrate, then record configurations every ``every`` sweeps.
 

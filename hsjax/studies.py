@@ -69,7 +69,6 @@ from . import rng as rng_lib
 from . import run as run_lib
 from . import schedules as schedules_lib
 from .config import (
-    POUR_DEFAULTS,
     ConfigError,
     InitSpec,
     ProtocolSpec,
@@ -401,8 +400,9 @@ def size_scan(systems=THESIS_SIZES, box=(3.0, 3.0, 5.0), *, replicas: int = 3, s
         replicas: members per system.
         seed: the ensemble seed.
         protocols: protocol list (dicts ``{"kind": ..., options}`` or ProtocolSpecs); default a
-            pour with the plateau criterion (window 500, tolerance 2e-4 d, at most 44,000
-            passes, as the thesis's Sec. 4.4 runs).
+            pour with the plateau criterion (the pour's window and tolerance, at most
+            :data:`hsjax.settings.SIZE_SCAN_MAX_SWEEPS` passes: the thesis's 1000-sphere bed needs a
+            little over its 40,000; :func:`hsjax.settings.size_scan_pour`).
         temperature, thermal, max_move_fraction, dtype, strategy: see :func:`padded_ensemble`
             (``max_move_fraction`` in (0, 0.5]; the padded layout also caps every member's delta
             at half the scan's smallest diameter, the grouped one gives each ``fraction * d``).
@@ -430,9 +430,11 @@ def size_scan(systems=THESIS_SIZES, box=(3.0, 3.0, 5.0), *, replicas: int = 3, s
         raise ValueError(f"trace_every: expected an integer >= 1, got {trace_every!r}")
     if isinstance(checkpoint_every, bool) or int(checkpoint_every or 0) < 0:
         raise ValueError(f"checkpoint_every: expected an integer >= 0, got {checkpoint_every!r}")
-    specs = _protocol_specs(protocols if protocols is not None else
-                            [dict(kind="pour", window=POUR_DEFAULTS["window"], tolerance=POUR_DEFAULTS["tolerance"],
-                                  max_sweeps=44_000)])
+    if protocols is None:
+        from .settings import size_scan_pour
+
+        protocols = [dict(kind="pour", **size_scan_pour().to_options())]
+    specs = _protocol_specs(protocols)
     systems = _systems(systems)
     if layout == "grouped":
         settings = dict(box=[float(v) for v in box], replicas=int(replicas), seed=_plain_seed(seed),
