@@ -243,6 +243,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--resume", default=None, metavar="DIR",
                      help="continue the run in DIR from its latest checkpoint (bit-identical)")
     run.add_argument("--replicas", type=_count("--replicas"), default=None)
+    run.add_argument("--neighbour-list", choices=("auto", "verlet", "all_pairs"), default=None,
+                     help="with --resume: continue with this kernel (" + NEIGHBOUR_LIST_HELP + "); it never "
+                     "changes the trajectory, so the resumed run stays bit-identical")
+    run.add_argument("--neighbour-skin", type=_positive_float("--neighbour-skin"), default=None,
+                     help="with --resume: continue with this Verlet skin [length] (trajectory-neutral too)")
     run.add_argument("--checkpoint-every", type=_count("--checkpoint-every", low=0), default=None,
                      help=f"checkpoint every this many sweeps (default {DEFAULT_CHECKPOINT_EVERY}, or the "
                      "resumed run's; 0: never)")
@@ -625,8 +630,16 @@ def _run_file(args) -> dict:
         if isinstance(spec, ScanSpec):
             raise ValueError("--resume: a size scan resumes from the recipe stored in its folder; drop the scene "
                              f"file {args.scene!r}")
+        sampler = {k: v for k, v in (("neighbour_list", args.neighbour_list), ("neighbour_skin", args.neighbour_skin))
+                   if v is not None}
         return resume(args.resume, spec, replicas=args.replicas, out_dir=args.out,
-                      progress=not args.no_progress, checkpoint_every=every, overwrite=args.overwrite)
+                      progress=not args.no_progress, checkpoint_every=every, overwrite=args.overwrite,
+                      sampler=sampler or None)
+    for flag, value in (("--neighbour-list", args.neighbour_list), ("--neighbour-skin", args.neighbour_skin)):
+        if value is not None:
+            key = flag[2:].replace("-", "_")
+            raise ValueError(f"{flag}: picks what a resumed run (--resume DIR) continues with; a new run takes "
+                             f"{key} from its scene file (set {key} = ... there)")
     if args.scene is None:
         raise ValueError("run: give a scene file (or --resume DIR to continue a run)")
     if args.out is None:

@@ -53,6 +53,13 @@ Protocols run in order on the same ensemble. A key the protocol would ignore is 
 thesis one, the settling keys of a shake with ``passes``, ``patience`` / ``min_rise`` without
 ``stop_when_stalled`` (:func:`check_settling_keys`, shared with the command line).
 
+Each ``[[protocol]]`` table is mapped onto its settings class (:mod:`hsjax.settings`:
+``PourSettings``, ``ShakeSettings``, ``AnnealSettings``, ``SampleSettings``), the one home of its
+defaults and rules, shared with the command line. ``dtype``, ``strategy``, ``neighbour_list`` and
+``neighbour_skin`` are the sampler's options (``SamplerOptions``), not physics: a run's recipe
+stores them apart (``sampler`` in ``run.json``), and a resumed run may change the neighbour list
+and skin, which never change a trajectory, but not the strategy or dtype, which do.
+
 Every problem is reported as :class:`ConfigError` (a ``ValueError``) naming the key and the valid
 range, before anything is compiled.
 """
@@ -101,6 +108,7 @@ __all__ = [
     "load_scene_file",
     "parse_config",
     "scene_from_dict",
+    "scene_recipe",
     "spec_to_dict",
 ]
 
@@ -383,9 +391,19 @@ def check_protocols(scene, specs) -> None:
                                   "set thermal = true (or a temperature > 0)")
 
 
+def scene_recipe(scene: Scene) -> dict:
+    """A scene as a run's recipe stores it: the physics at the top level
+    (:meth:`Scene.physics_dict`), the sampler's choices apart under ``sampler``
+    (:class:`~hsjax.settings.SamplerOptions`), so that a resume can tell the options that must
+    match from those it may change."""
+    return dict(scene.physics_dict(), sampler=scene.sampler_options().to_dict())
+
+
 def scene_from_dict(data: dict) -> Scene:
-    """A :class:`Scene` from :meth:`Scene.to_dict` output (checkpoints, ``run.json``)."""
+    """A :class:`Scene` from :meth:`Scene.to_dict` or :func:`scene_recipe` output (checkpoints,
+    ``run.json``; a recipe's ``sampler`` table, where it has one, gives the sampler options)."""
     spec = dict(data)
+    spec.update(spec.pop("sampler", None) or {})
     n, box = spec.pop("n"), spec.pop("box")
     if spec.get("dtype") == "float64":
         import jax
@@ -400,10 +418,10 @@ def scene_from_dict(data: dict) -> Scene:
 def spec_to_dict(spec: RunSpec, replicas: Optional[int] = None) -> dict:
     """The JSON recipe of a run (stored in ``run.json`` and in checkpoints).
 
-    ``parse_config``-compatible: scene keys at the top level, ``init``, ``protocol``, ``seed``,
-    ``replicas``.
+    The physics keys at the top level, the sampler options under ``sampler``
+    (:func:`scene_recipe`), then ``init``, ``protocol``, ``seed``, ``replicas``.
     """
-    out = dict(spec.scene.to_dict())
+    out = scene_recipe(spec.scene)
     out.update(seed=int(spec.seed), replicas=int(replicas or spec.replicas),
                init=dict(method=spec.init.method, **spec.init.options),
                protocol=[dict(kind=p.kind, **_plain(p.options)) for p in spec.protocols])

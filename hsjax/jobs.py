@@ -36,7 +36,7 @@ from . import settings as settings_lib
 from .config import ProtocolSpec, RunSpec, check_protocols, scene_from_dict, spec_to_dict
 
 __all__ = ["initial_positions", "execute", "run_job", "resume", "bulk_summary", "TraceRecorder",
-           "recipe_fingerprint"]
+           "recipe_fingerprint", "run_fingerprint"]
 
 CHECKPOINT_FOLDER = "checkpoints"
 
@@ -195,6 +195,37 @@ def recipe_fingerprint(recipe: dict) -> str:
     """SHA-256 of the canonical JSON of a run recipe."""
     text = json.dumps(recipe, sort_keys=True, default=_plain)
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+# A recipe's keys besides the scene's (the physics at the top level, the sampler under "sampler").
+RECIPE_KEYS = ("seed", "replicas", "init", "protocol", "trace_every", "study", "sampler")
+
+
+def _split_recipe(recipe: dict):
+    """``(rest, sampler)``: the recipe without its sampler options, and those options (from its
+    ``sampler`` table, or from the top level where a recipe written before they had their own
+    table holds them)."""
+    fields = settings_lib.SamplerOptions.fields()
+    rest = {k: v for k, v in recipe.items() if k not in fields and k != "sampler"}
+    sampler = {k: recipe[k] for k in fields if k in recipe}
+    sampler.update(recipe.get("sampler") or {})
+    return rest, sampler
+
+
+def _must_match(recipe: dict) -> dict:
+    """What a resume checks: the physics, seed, replicas, init, protocols, trace interval and the
+    sampler options that change a trajectory (strategy, dtype); not the trajectory-neutral ones
+    (neighbour list and skin) nor a study's bookkeeping."""
+    rest, sampler = _split_recipe(recipe)
+    rest.pop("study", None)
+    neutral = settings_lib.SamplerOptions.TRAJECTORY_NEUTRAL
+    return dict(rest, sampler={k: v for k, v in sampler.items() if k not in neutral})
+
+
+def run_fingerprint(recipe: dict) -> str:
+    """SHA-256 of what must match for a run to resume from another's checkpoint
+    (:func:`_must_match`); :func:`recipe_fingerprint` covers the whole recipe."""
+    return recipe_fingerprint(_must_match(recipe))
 
 
 def _plain(value):
@@ -737,6 +768,36 @@ def execute(spec: RunSpec, out_dir: Optional[str] = None, *, replicas: Optional[
         return job.run()
 
 
+def _resumed_scene(recipe, meta, spec, sampler, where):
+    """``(scene, recipe)`` a resumed run continues with: the checkpoint's physics, strategy and
+    dtype, with the trajectory-neutral sampler options of the scene file (``spec``) and of
+    ``sampler`` (in that order) put in; the recipe then records them."""
+    neutral = settings_lib.SamplerOptions.TRAJECTORY_NEUTRAL
+    rest, options = _split_recipe(recipe)
+    changes = {}
+    if spec is not None:
+        changes.update({k: getattr(spec.scene, k) for k in neutral})
+    for key, value in (sampler or {}).items():
+        if key not in neutral:
+            raise ckpt_lib.CheckpointError(
+                f"{where}: {key} changes the trajectory, so a resumed run keeps its checkpoint's "
+                f"({options.get(key)!r}); only {', '.join(neutral)} may change on resume")
+        if value is not None:
+            changes[key] = value
+    physics = {k: v for k, v in rest.items() if k not in RECIPE_KEYS}
+    scene = scene_from_dict(dict(physics, **options))
+    stored = {k: v for k, v in meta["ensemble"]["scene"].items() if k not in neutral}
+    if {k: v for k, v in scene.to_dict().items() if k not in neutral} != stored:
+        diff = _differences(stored, {k: v for k, v in scene.to_dict().items() if k not in neutral})
+        raise ckpt_lib.CheckpointError(f"{where}: the checkpoint's ensemble belongs to another scene: "
+                                       + "; ".join(diff[:6]))
+    changes = {k: v for k, v in changes.items() if v != options.get(k)}
+    if not changes:
+        return scene, recipe
+    scene = scene.with_options(changes)
+    return scene, dict(rest, sampler=scene.sampler_options().to_dict())
+
+
 def checkpoint_folder(run_dir) -> str:
     """The checkpoint folder of a run folder (or the folder itself if it holds checkpoints)."""
     run_dir = os.fspath(run_dir)
@@ -748,19 +809,23 @@ def checkpoint_folder(run_dir) -> str:
 
 def resume(run_dir, spec: Optional[RunSpec] = None, *, replicas: Optional[int] = None,
            out_dir: Optional[str] = None, progress: bool = True, checkpoint_every: Optional[int] = None,
-           chunk_hook: Optional[Callable] = None, overwrite: bool = False) -> dict:
+           chunk_hook: Optional[Callable] = None, overwrite: bool = False, sampler: Optional[dict] = None) -> dict:
     """Continue a run from its latest checkpoint (bit-identical to an uninterrupted run).
 
     Args:
         run_dir: the run's output folder (holding ``checkpoints/``), or the top folder of a size
             scan in the grouped layout (:func:`hsjax.studies.resume_size_scan`, which resumes
             every job's folder).
-        spec: optional scene file; it must describe the same run (scene, seed, replicas, init,
-            protocols) as the checkpoint.
+        spec: optional scene file; it must describe the same run (physics, seed, replicas, init,
+            protocols, strategy and dtype) as the checkpoint; its neighbour list and skin may differ
+            (the run continues with the file's, bit-identically).
         replicas: optional, checked against the checkpoint like ``spec``.
         out_dir: where to write the outputs (default ``run_dir``; another folder must not
             hold another run, unless ``overwrite``).
         checkpoint_every: override the interval (default: the checkpoint's).
+        sampler: trajectory-neutral sampler options to continue with (``neighbour_list``,
+            ``neighbour_skin``; see :class:`~hsjax.settings.SamplerOptions`): the ensemble's
+            neighbour structure is rebuilt for them from the restored positions.
 
     Raises:
         CheckpointError: no checkpoint, a corrupt one, or one that belongs to another run.
@@ -768,18 +833,19 @@ def resume(run_dir, spec: Optional[RunSpec] = None, *, replicas: Optional[int] =
     from . import studies
 
     if studies.is_grouped_scan(run_dir):
-        if spec is not None or replicas is not None or out_dir is not None:
+        if spec is not None or replicas is not None or out_dir is not None or sampler:
             raise ckpt_lib.CheckpointError(
                 f"--resume {os.fspath(run_dir)!r}: a grouped size scan resumes from its own run.json; "
-                "give no scene file, --replicas or --out")
+                "give no scene file, --replicas, --out or sampler options")
         return studies.resume_size_scan(run_dir, progress=progress, checkpoint_every=checkpoint_every,
                                         chunk_hook=chunk_hook).summary
     return _resume_job(run_dir, spec, replicas=replicas, out_dir=out_dir, progress=progress,
-                       checkpoint_every=checkpoint_every, chunk_hook=chunk_hook, overwrite=overwrite)[0]
+                       checkpoint_every=checkpoint_every, chunk_hook=chunk_hook, overwrite=overwrite,
+                       sampler=sampler)[0]
 
 
 def _resume_job(run_dir, spec=None, *, replicas=None, out_dir=None, progress=True, checkpoint_every=None,
-                chunk_hook=None, overwrite=False, parent=None, name=None):
+                chunk_hook=None, overwrite=False, parent=None, name=None, sampler=None):
     """:func:`resume` of one job's folder; returns ``(summary, job)``. With ``parent`` (a resumed
     study's folder) the job's folder is ``parent.child(name)``."""
     folder = checkpoint_folder(run_dir)
@@ -792,24 +858,20 @@ def _resume_job(run_dir, spec=None, *, replicas=None, out_dir=None, progress=Tru
     if spec is not None:
         mine = dict(spec_to_dict(spec, replicas=replicas or recipe.get("replicas")),
                     trace_every=recipe.get("trace_every"))
-        stored = {k: v for k, v in recipe.items() if k != "study"}
-        if recipe_fingerprint(mine) != recipe_fingerprint(stored):
-            diff = _differences(json.loads(json.dumps(stored, default=_plain)),
-                                json.loads(json.dumps(mine, default=_plain)))
+        if run_fingerprint(mine) != run_fingerprint(recipe):
+            diff = _differences(json.loads(json.dumps(_must_match(recipe), default=_plain)),
+                                json.loads(json.dumps(_must_match(mine), default=_plain)))
             raise ckpt_lib.CheckpointError(
                 f"{where}: the checkpoint belongs to another scene or run; it differs in "
                 + "; ".join(diff[:6]) + (" ..." if len(diff) > 6 else ""))
     elif replicas is not None and int(replicas) != int(recipe.get("replicas", replicas)):
         raise ckpt_lib.CheckpointError(f"{where}: the checkpoint has {recipe.get('replicas')} replicas, "
                                        f"not {replicas}")
-    scene_dict = {k: v for k, v in recipe.items()
-                  if k not in ("seed", "replicas", "init", "protocol", "trace_every", "study")}
-    scene = scene_from_dict(scene_dict)
-    if scene.to_dict() != meta["ensemble"]["scene"]:
-        diff = _differences(meta["ensemble"]["scene"], scene.to_dict())
-        raise ckpt_lib.CheckpointError(f"{where}: the checkpoint's ensemble belongs to another scene: "
-                                       + "; ".join(diff[:6]))
+    scene, recipe = _resumed_scene(recipe, meta, spec, sampler, where)
     ens = ckpt_lib.ensemble_from_tree(scene, tree["ensemble"], meta["ensemble"])
+    neutral = settings_lib.SamplerOptions.TRAJECTORY_NEUTRAL
+    if any(meta["ensemble"]["scene"].get(k) != scene.to_dict()[k] for k in neutral):
+        ens = run_lib.reallocate(ens)  # another kernel: its neighbour structure, from the restored state
     protocols = []
     for entry in recipe["protocol"]:
         entry = dict(entry)

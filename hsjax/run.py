@@ -51,6 +51,7 @@ __all__ = [
     "RunResult",
     "make_ensemble",
     "member_table",
+    "reallocate",
     "params_table",
     "select_members",
     "run_chunk",
@@ -187,6 +188,29 @@ def make_ensemble(scene, positions, *, seed=0, active=None, order_key=None, memb
     ens = Ensemble(scene=scene, state=state, spec=spec, cell_capacity=capacity, order_key=okey,
                    member_keys=mkeys, diameters=d, weights=w, independent_orders=independent_orders)
     return dataclasses.replace(ens, defaults=_check_defaults(scene, batch, defaults, member_max_move(ens)))
+
+
+def reallocate(ens: Ensemble, scene=None) -> Ensemble:
+    """The ensemble under ``scene`` (default its own), its neighbour structure allocated and built
+    anew from the current state: how a run continues with another neighbour kernel or skin.
+
+    ``scene`` must hold the same physics, strategy and dtype (only the trajectory-neutral sampler
+    options, :class:`hsjax.settings.SamplerOptions`, may differ). Positions, sweep counters, keys
+    and per-member arrays are kept; the list is rebuilt from the current positions, which (like
+    every rebuild, see :mod:`hsjax.neighbours`) changes no trajectory. The all-pairs kernel gets
+    capacity 0 (no list).
+    """
+    scene = ens.scene if scene is None else scene
+    state = ens.state
+    spec = nbr_lib.allocate(scene, np.asarray(state.positions), np.asarray(state.active),
+                            diameters=np.asarray(ens.diameters))
+    neighbours, build_error = _build_lists(scene, state.positions, state.active, ens.diameters, spec=spec)
+    state = state._replace(neighbours=neighbours, reference_positions=state.positions,
+                           error=(state.error & ~OVERFLOW_BITS) | build_error)
+    out = dataclasses.replace(ens, scene=scene, state=state, spec=spec)
+    if out.defaults is not None:  # a thinner skin may no longer cover a member's own delta
+        _check_defaults(scene, out.size, out.defaults, member_max_move(out))
+    return out
 
 
 def select_members(ens: Ensemble, members) -> Ensemble:

@@ -443,6 +443,29 @@ class Scene:
             out["masses"] = [float(v) for v in np.asarray(self.masses, dtype=np.float64)]
         return out
 
+    # The sampler's choices (hsjax.settings.SamplerOptions): what runs the physics, not the physics.
+    SAMPLER_FIELDS = ("strategy", "dtype", "neighbour_list", "neighbour_skin")
+
+    def physics_dict(self) -> dict:
+        """:meth:`to_dict` without the sampler's choices (:meth:`sampler_options`)."""
+        return {k: v for k, v in self.to_dict().items() if k not in self.SAMPLER_FIELDS}
+
+    def sampler_options(self):
+        """The sampler's choices: a :class:`hsjax.settings.SamplerOptions`."""
+        from .settings import SamplerOptions
+
+        return SamplerOptions(strategy=self.strategy, dtype=self.dtype, neighbour_list=self.neighbour_list,
+                              neighbour_skin=self.neighbour_skin)
+
+    def with_options(self, options) -> "Scene":
+        """The same physics run by other sampler options (a :class:`~hsjax.settings.SamplerOptions`,
+        or a dict of some of its keys); a skin of None is the default for the scene's ``max_move``."""
+        changes = options.to_dict() if hasattr(options, "to_dict") else dict(options)
+        unknown = set(changes) - set(self.SAMPLER_FIELDS)
+        if unknown:
+            _fail(sorted(unknown)[0], f"not a sampler option; those are {list(self.SAMPLER_FIELDS)}")
+        return self.replace(**changes)
+
     def replace(self, **changes) -> "Scene":
         """A new validated scene with some constructor arguments changed (``Scene.create`` names)."""
         spec = self.to_dict()

@@ -287,9 +287,9 @@ def _protocol_specs(protocols):
 
 
 def _recipe(scene, seed, replicas, protocols, study, init):
-    from .config import _plain
+    from .config import _plain, scene_recipe
 
-    out = dict(scene.to_dict())
+    out = scene_recipe(scene)
     out.update(seed=int(seed) if isinstance(seed, (int, np.integer)) else str(seed), replicas=int(replicas),
                init=init, protocol=[dict(kind=p.kind, **_plain(p.options)) for p in protocols], study=study)
     return out
