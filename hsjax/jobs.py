@@ -34,10 +34,11 @@ from . import io as io_lib
 from . import protocols as protocols_lib
 from . import rng as rng_lib
 from . import run as run_lib
+from . import settings as settings_lib
 from .config import ProtocolSpec, RunSpec, check_protocols, scene_from_dict, spec_to_dict
 
 __all__ = ["initial_positions", "execute", "run_job", "resume", "bulk_summary", "TraceRecorder",
-           "recipe_fingerprint"]
+           "recipe_fingerprint", "run_fingerprint"]
 
 CHECKPOINT_FOLDER = outputs.CHECKPOINT_FOLDER
 
@@ -198,6 +199,37 @@ def recipe_fingerprint(recipe: dict) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+# A recipe's keys besides the scene's (the physics at the top level, the sampler under "sampler").
+RECIPE_KEYS = ("seed", "replicas", "init", "protocol", "trace_every", "study", "sampler")
+
+
+def _split_recipe(recipe: dict):
+    """``(rest, sampler)``: the recipe without its sampler options, and those options (from its
+    ``sampler`` table, or from the top level where a recipe written before they had their own
+    table holds them)."""
+    fields = settings_lib.SamplerOptions.fields()
+    rest = {k: v for k, v in recipe.items() if k not in fields and k != "sampler"}
+    sampler = {k: recipe[k] for k in fields if k in recipe}
+    sampler.update(recipe.get("sampler") or {})
+    return rest, sampler
+
+
+def _must_match(recipe: dict) -> dict:
+    """What a resume checks: the physics, seed, replicas, init, protocols, trace interval and the
+    sampler options that change a trajectory (strategy, dtype); not the trajectory-neutral ones
+    (neighbour list and skin) nor a study's bookkeeping."""
+    rest, sampler = _split_recipe(recipe)
+    rest.pop("study", None)
+    neutral = settings_lib.SamplerOptions.TRAJECTORY_NEUTRAL
+    return dict(rest, sampler={k: v for k, v in sampler.items() if k not in neutral})
+
+
+def run_fingerprint(recipe: dict) -> str:
+    """SHA-256 of what must match for a run to resume from another's checkpoint
+    (:func:`_must_match`); :func:`recipe_fingerprint` covers the whole recipe."""
+    return recipe_fingerprint(_must_match(recipe))
+
+
 def _plain(value):
     if isinstance(value, np.generic):
         return value.item()
@@ -230,8 +262,9 @@ def _differences(a, b, prefix=""):
 # ----------------------------------------------------------------------------- protocol dispatch
 def _run_protocol(kind, ens, options, *, progress, resume, on_chunk):
     """Run one protocol; returns ``(ensemble, result dict, frames, extra)``; frames are
-    ``(positions (B, N, 3), label, sweeps since the protocol's start)``."""
-    opts = dict(options)
+    ``(positions (B, N, 3), label, sweeps since the protocol's start)``. Keys the options do not
+    give take the defaults of :mod:`hsjax.settings`."""
+    opts = settings_lib.protocol_arguments(kind, options)
     if kind == "pour":
         res = protocols_lib.pour(ens, progress=progress, resume=resume, on_chunk=on_chunk, **opts)
         ens = res.run.ensemble
@@ -251,7 +284,7 @@ def _run_protocol(kind, ens, options, *, progress, resume, on_chunk):
         frames = [(res.frames[c], f"shake cycle {c + 1}", int(ends[c])) for c in range(res.cycles)]
         return ens, result, frames, None
     if kind == "anneal":
-        schedules = opts.pop("schedules", None) or [opts.pop("schedule", "thesis")]
+        schedules = opts.pop("schedules")
         res = protocols_lib.anneal(ens, schedules, progress=progress, resume=resume, on_chunk=on_chunk, **opts)
         ens = res.run.ensemble
         result = dict(kind="anneal", sweeps=int(res.temperatures.shape[0]),
@@ -261,10 +294,10 @@ def _run_protocol(kind, ens, options, *, progress, resume, on_chunk):
         return ens, result, [], None
     if kind == "sample":
         run_res, samples, sample_sweeps = protocols_lib.sample(
-            ens, opts.get("sweeps", 1000), equilibrate=opts.get("equilibrate", 0),
-            every=opts.get("every", 100), progress=progress, resume=resume, on_chunk=on_chunk)
+            ens, opts["sweeps"], equilibrate=opts["equilibrate"],
+            every=opts["every"], progress=progress, resume=resume, on_chunk=on_chunk)
         ens = run_res.ensemble
-        result = dict(kind="sample", sweeps=int(opts.get("sweeps", 1000) + opts.get("equilibrate", 0)),
+        result = dict(kind="sample", sweeps=int(opts["sweeps"] + opts["equilibrate"]),
                       samples=int(samples.shape[1]))
         frames = [(samples[:, k], "sample", int(sample_sweeps[k])) for k in range(samples.shape[1])]
         return ens, result, frames, (samples, sample_sweeps)
@@ -276,9 +309,8 @@ def _pour_convergence(ens, res, opts) -> dict:
     tolerance, what stopped it, and for a member the pass cap stopped, the expected under-read
     of its packing fraction (:func:`hsjax.estimates.pour_convergence`)."""
     from . import estimates
-    from .config import POUR_DEFAULTS
 
-    settings = dict(POUR_DEFAULTS, **{k: v for k, v in opts.items() if k in POUR_DEFAULTS})
+    settings = opts  # every pour key, defaults filled in (settings_lib.protocol_arguments)
     tolerance = None if settings["criterion"] == "passes" else float(settings["tolerance"])
 
     def plain(values):
@@ -766,6 +798,36 @@ def execute(spec: RunSpec, out_dir: Optional[str] = None, *, replicas: Optional[
         return job.run()
 
 
+def _resumed_scene(recipe, meta, spec, sampler, where):
+    """``(scene, recipe)`` a resumed run continues with: the checkpoint's physics, strategy and
+    dtype, with the trajectory-neutral sampler options of the scene file (``spec``) and of
+    ``sampler`` (in that order) put in; the recipe then records them."""
+    neutral = settings_lib.SamplerOptions.TRAJECTORY_NEUTRAL
+    rest, options = _split_recipe(recipe)
+    changes = {}
+    if spec is not None:
+        changes.update({k: getattr(spec.scene, k) for k in neutral})
+    for key, value in (sampler or {}).items():
+        if key not in neutral:
+            raise ckpt_lib.CheckpointError(
+                f"{where}: {key} changes the trajectory, so a resumed run keeps its checkpoint's "
+                f"({options.get(key)!r}); only {', '.join(neutral)} may change on resume")
+        if value is not None:
+            changes[key] = value
+    physics = {k: v for k, v in rest.items() if k not in RECIPE_KEYS}
+    scene = scene_from_dict(dict(physics, **options))
+    stored = {k: v for k, v in meta["ensemble"]["scene"].items() if k not in neutral}
+    if {k: v for k, v in scene.to_dict().items() if k not in neutral} != stored:
+        diff = _differences(stored, {k: v for k, v in scene.to_dict().items() if k not in neutral})
+        raise ckpt_lib.CheckpointError(f"{where}: the checkpoint's ensemble belongs to another scene: "
+                                       + "; ".join(diff[:6]))
+    changes = {k: v for k, v in changes.items() if v != options.get(k)}
+    if not changes:
+        return scene, recipe
+    scene = scene.with_options(changes)
+    return scene, dict(rest, sampler=scene.sampler_options().to_dict())
+
+
 def checkpoint_folder(run_dir) -> str:
     """The checkpoint folder of a run folder (or the folder itself if it holds checkpoints)."""
     run_dir = os.fspath(run_dir)
@@ -777,18 +839,22 @@ def checkpoint_folder(run_dir) -> str:
 
 def resume(run_dir, spec: Optional[RunSpec] = None, *, replicas: Optional[int] = None,
            out_dir: Optional[str] = None, progress: bool = True, checkpoint_every: Optional[int] = None,
-           chunk_hook: Optional[Callable] = None, overwrite: bool = False) -> dict:
+           chunk_hook: Optional[Callable] = None, overwrite: bool = False, sampler: Optional[dict] = None) -> dict:
     """Continue a run from its latest checkpoint (bit-identical to an uninterrupted run).
 
     Args:
         run_dir: the run's output folder (holding ``checkpoints/``); the top folder of a size
             scan in the grouped layout resumes with :func:`hsjax.studies.resume_size_scan`.
-        spec: optional scene file; it must describe the same run (scene, seed, replicas, init,
-            protocols) as the checkpoint.
+        spec: optional scene file; it must describe the same run (physics, seed, replicas, init,
+            protocols, strategy and dtype) as the checkpoint; its neighbour list and skin may differ
+            (the run continues with the file's, bit-identically).
         replicas: optional, checked against the checkpoint like ``spec``.
         out_dir: where to write the outputs (default ``run_dir``; another folder must not
             hold another run, unless ``overwrite``).
         checkpoint_every: override the interval (default: the checkpoint's).
+        sampler: trajectory-neutral sampler options to continue with (``neighbour_list``,
+            ``neighbour_skin``; see :class:`~hsjax.settings.SamplerOptions`): the ensemble's
+            neighbour structure is rebuilt for them from the restored positions.
 
     Raises:
         CheckpointError: no checkpoint, a corrupt one, or one that belongs to another run.
@@ -799,11 +865,12 @@ def resume(run_dir, spec: Optional[RunSpec] = None, *, replicas: Optional[int] =
             f"--resume {os.fspath(run_dir)!r}: a size scan in the grouped layout; resume it with "
             "hsjax.studies.resume_size_scan (or hsjax run --resume), which resumes every job's folder")
     return resume_job_outcome(run_dir, spec, replicas=replicas, out_dir=out_dir, progress=progress,
-                       checkpoint_every=checkpoint_every, chunk_hook=chunk_hook, overwrite=overwrite)[0]
+                              checkpoint_every=checkpoint_every, chunk_hook=chunk_hook, overwrite=overwrite,
+                              sampler=sampler)[0]
 
 
 def resume_job_outcome(run_dir, spec=None, *, replicas=None, out_dir=None, progress=True, checkpoint_every=None,
-                       chunk_hook=None, overwrite=False, parent=None, name=None):
+                       chunk_hook=None, overwrite=False, parent=None, name=None, sampler=None):
     """:func:`resume` of one job's folder, returning ``(summary, job)``. With ``parent`` (a
     resumed study's folder) the job's folder is ``parent.child(name)``."""
     folder = checkpoint_folder(run_dir)
@@ -816,24 +883,20 @@ def resume_job_outcome(run_dir, spec=None, *, replicas=None, out_dir=None, progr
     if spec is not None:
         mine = dict(spec_to_dict(spec, replicas=replicas or recipe.get("replicas")),
                     trace_every=recipe.get("trace_every"))
-        stored = {k: v for k, v in recipe.items() if k != "study"}
-        if recipe_fingerprint(mine) != recipe_fingerprint(stored):
-            diff = _differences(json.loads(json.dumps(stored, default=_plain)),
-                                json.loads(json.dumps(mine, default=_plain)))
+        if run_fingerprint(mine) != run_fingerprint(recipe):
+            diff = _differences(json.loads(json.dumps(_must_match(recipe), default=_plain)),
+                                json.loads(json.dumps(_must_match(mine), default=_plain)))
             raise ckpt_lib.CheckpointError(
                 f"{where}: the checkpoint belongs to another scene or run; it differs in "
                 + "; ".join(diff[:6]) + (" ..." if len(diff) > 6 else ""))
     elif replicas is not None and int(replicas) != int(recipe.get("replicas", replicas)):
         raise ckpt_lib.CheckpointError(f"{where}: the checkpoint has {recipe.get('replicas')} replicas, "
                                        f"not {replicas}")
-    scene_dict = {k: v for k, v in recipe.items()
-                  if k not in ("seed", "replicas", "init", "protocol", "trace_every", "study")}
-    scene = scene_from_dict(scene_dict)
-    if scene.to_dict() != meta["ensemble"]["scene"]:
-        diff = _differences(meta["ensemble"]["scene"], scene.to_dict())
-        raise ckpt_lib.CheckpointError(f"{where}: the checkpoint's ensemble belongs to another scene: "
-                                       + "; ".join(diff[:6]))
+    scene, recipe = _resumed_scene(recipe, meta, spec, sampler, where)
     ens = ckpt_lib.ensemble_from_tree(scene, tree["ensemble"], meta["ensemble"])
+    neutral = settings_lib.SamplerOptions.TRAJECTORY_NEUTRAL
+    if any(meta["ensemble"]["scene"].get(k) != scene.to_dict()[k] for k in neutral):
+        ens = run_lib.reallocate(ens)  # another kernel: its neighbour structure, from the restored state
     protocols = []
     for entry in recipe["protocol"]:
         entry = dict(entry)
