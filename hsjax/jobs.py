@@ -548,7 +548,6 @@ class _Job:
         summary["warnings"] = warnings
 
     def finish(self) -> dict:
-        from . import trajectory
 
         ens = self.ens
         scene = ens.scene
@@ -596,9 +595,7 @@ class _Job:
         groups, labels = _member_groups(self.recipe, summary, ens.size)
         outputs.write_final(stage("final.npz"), final, member_d, np.asarray(scene.box), np.asarray(scene.periodic),
                             active, groups=groups, labels=labels)
-        io_lib.write_csv(stage("trace.csv"),
-                         ["protocol", "kind", "member", "sweep", "potential_energy", "acceptance",
-                          "z_min", "z_max"], self.recorder.csv_rows(kinds))
+        outputs.write_trace(stage("trace.csv"), self.recorder.csv_rows(kinds))
         cycle_rows = []
         for index, result in enumerate(self.results):
             if result["kind"] != "shake":
@@ -620,24 +617,18 @@ class _Job:
         box = np.asarray(scene.box, np.float64)
         masses = np.asarray(ens.weights, np.float64) * float(scene.reference_diameter)
         energies = protocols_lib.member_energies(ens)
-        io_lib.atomic_write_with(stage("final.gsd"), lambda p: trajectory.write_gsd(
-            p, final, member_d, box, active=active, masses=masses, sweeps=[self.done] * ens.size,
-            members=np.arange(ens.size), energies=energies))
-        io_lib.atomic_write_with(stage("final.xyz"), lambda p: trajectory.write_xyz(
-            p, final, member_d, box, periodic=scene.periodic, active=active, sweeps=[self.done] * ens.size,
-            members=np.arange(ens.size), energies=energies))
+        outputs.write_final_frames(stage("final.gsd"), stage("final.xyz"), final, member_d, box, scene.periodic,
+                                   active=active, masses=masses, sweeps=[self.done] * ens.size,
+                                   members=np.arange(ens.size), energies=energies)
         if self.frames:
             folder = os.path.dirname(stage(os.path.join("trajectory", "member_000.gsd")))
             stack = np.stack([f[0] for f in self.frames], axis=1)  # (B, F, N, 3)
             sweeps = [f[1] for f in self.frames]
             for b in range(ens.size):
                 base = os.path.join(folder, f"member_{b:03d}")
-                io_lib.atomic_write_with(base + ".gsd", lambda p, b=b: trajectory.write_gsd(
-                    p, stack[b], member_d[b], box, active=active[b], masses=masses[b], sweeps=sweeps,
-                    members=[b] * len(sweeps)))
-                io_lib.atomic_write_with(base + ".xyz", lambda p, b=b: trajectory.write_xyz(
-                    p, stack[b], member_d[b], box, periodic=scene.periodic, active=active[b], sweeps=sweeps,
-                    members=[b] * len(sweeps)))
+                outputs.write_final_frames(base + ".gsd", base + ".xyz", stack[b], member_d[b], box, scene.periodic,
+                                           active=active[b], masses=masses[b], sweeps=sweeps,
+                                           members=[b] * len(sweeps))
         if summary.get("size_scan") is not None:
             tables.write_size_scan_csv(stage("size_scan.csv"), summary["size_scan"])
         io_lib.write_json(stage("summary.json"), summary)

@@ -55,7 +55,7 @@ from .io import OutputError, file_mode
 
 __all__ = ["FORMAT_VERSION", "RUN_ENTRIES", "RunFolder", "file_mode", "run_entries", "write_final",
            "read_final", "OutputError", "checkpointed_folders", "holds_checkpoints", "is_grouped_scan",
-           "read_recipe", "aborting"]
+           "read_recipe", "aborting", "TRACE_COLUMNS", "write_trace", "write_final_frames"]
 
 #: Version of the run-folder format (``final.npz`` and ``summary.json`` carry it).
 FORMAT_VERSION = 1
@@ -293,6 +293,32 @@ def aborting(folder: Optional[RunFolder]):
         if folder is not None:
             folder.abort()
         raise
+
+
+# ----------------------------------------------------------------------------- trace, frames
+#: The columns of ``trace.csv``: one row per member every ``trace_every`` sweeps of a protocol.
+TRACE_COLUMNS = ("protocol", "kind", "member", "sweep", "potential_energy", "acceptance", "z_min", "z_max")
+
+
+def write_trace(path, rows) -> None:
+    """``trace.csv``: ``rows`` of :data:`TRACE_COLUMNS` (protocol index and kind, member, sweep,
+    potential energy U / (m_ref g d_ref), acceptance over the interval, lowest and highest centre)."""
+    io_lib.write_csv(path, list(TRACE_COLUMNS), rows)
+
+
+def write_final_frames(gsd_path, xyz_path, positions, diameters, box, periodic, *, active=None, masses=None,
+                       sweeps=None, members=None, energies=None) -> None:
+    """``final.gsd`` and ``final.xyz`` (or a member's trajectory): one frame per row of
+    ``positions`` (F, N, 3), each frame with its active spheres only (see :mod:`hsjax.trajectory`),
+    both written atomically."""
+    from . import trajectory
+
+    io_lib.atomic_write_with(gsd_path, lambda p: trajectory.write_gsd(
+        p, positions, diameters, box, active=active, masses=masses, sweeps=sweeps, members=members,
+        energies=energies))
+    io_lib.atomic_write_with(xyz_path, lambda p: trajectory.write_xyz(
+        p, positions, diameters, box, periodic=periodic, active=active, sweeps=sweeps, members=members,
+        energies=energies))
 
 
 # ----------------------------------------------------------------------------- what a folder holds

@@ -684,7 +684,7 @@ def _write_grouped_outputs(folder, result, runs, specs):
     """Top-level outputs of a grouped scan in the padded layout's format (members padded to N_max
     with an ``active`` mask), so readers of ``final.*`` need not know the layout; staged in the
     scan's :class:`~hsjax.outputs.RunFolder`."""
-    from . import outputs, trajectory
+    from . import outputs
     from . import protocols as protocols_lib
 
     stage = folder.stage
@@ -715,11 +715,8 @@ def _write_grouped_outputs(folder, result, runs, specs):
                         groups=np.asarray(result.members),
                         labels=[f"N = {int(n)}, d = {float(d):g}" for n, d in result.systems])
     members = np.arange(batch)
-    io_lib.atomic_write_with(stage("final.gsd"), lambda p: trajectory.write_gsd(
-        p, final, diameters, box, active=active, masses=masses, sweeps=sweeps, members=members, energies=energies))
-    io_lib.atomic_write_with(stage("final.xyz"), lambda p: trajectory.write_xyz(
-        p, final, diameters, box, periodic=scene.periodic, active=active, sweeps=sweeps, members=members,
-        energies=energies))
+    outputs.write_final_frames(stage("final.gsd"), stage("final.xyz"), final, diameters, box, scene.periodic,
+                               active=active, masses=masses, sweeps=sweeps, members=members, energies=energies)
     kinds = [p.kind for p in specs]
     rows = []
     for job, run in zip(result.jobs, runs):
@@ -728,8 +725,7 @@ def _write_grouped_outputs(folder, result, runs, specs):
             row[2] = int(job.members[int(row[2])])
             rows.append(row)
     rows.sort(key=lambda r: (int(r[0]), int(r[3]), int(r[2])))  # protocol, sweep, member
-    io_lib.write_csv(stage("trace.csv"),
-                     ["protocol", "kind", "member", "sweep", "potential_energy", "acceptance", "z_min", "z_max"], rows)
+    outputs.write_trace(stage("trace.csv"), rows)
     write_size_scan_csv(stage("size_scan.csv"), result.table)
     io_lib.write_json(stage("summary.json"), result.summary)
 

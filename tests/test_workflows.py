@@ -127,30 +127,38 @@ def test_anneal_two_schedules_then_analyze_per_schedule(tmp_path):
     assert all(b["quantities"]["mean_height"]["n"] == 2 for b in blocks)
 
 
-@pytest.mark.parametrize("layout", ["padded", "grouped"])
-def test_scan_then_analyze_per_system_with_own_diameters(tmp_path, layout):
+@pytest.mark.parametrize("layout, replicas", [("padded", 2), ("grouped", 1)])
+def test_scan_then_analyze_per_system_with_own_diameters(tmp_path, layout, replicas):
+    """Both layouts; the grouped one with a single replica per system, where no statistic over
+    replicas is defined: every command still ends cleanly and says why."""
     out = tmp_path / layout
-    code, text, err = _cli(["scan", "--systems", "12:0.5,20:0.4", *BOX, "--replicas", "2", *POUR,
+    code, text, err = _cli(["scan", "--systems", "12:0.5,20:0.4", *BOX, "--replicas", str(replicas), *POUR,
                             "--layout", layout, *QUIET, "--out", str(out)])
     assert code == 0, err
     assert "N = 12" in text and "N = 20" in text
-    result = _analyse(out, 4, [0.5, 0.5, 0.4, 0.4])
+    members = [list(range(replicas)), list(range(replicas, 2 * replicas))]
+    result = _analyse(out, 2 * replicas, [0.5] * replicas + [0.4] * replicas)
     rows = result["groups"]["rows"]
     assert result["groups"]["kind"] == "system"
-    assert [(row["num_spheres"], row["members"]) for row in rows] == [(12, [0, 1]), (20, [2, 3])]
+    assert [(row["num_spheres"], row["members"]) for row in rows] == [(12, members[0]), (20, members[1])]
     assert [row["diameter"] for row in rows] == pytest.approx([0.5, 0.4])  # float32 runs
     # the members' own sphere counts and diameters reach the GSD file too
     frames = _gsd_frames(out / "final.gsd")
-    assert [(n, round(float(d.max()), 6)) for n, d in frames] == [(12, 0.5), (12, 0.5), (20, 0.4), (20, 0.4)]
+    assert [(n, round(float(d.max()), 6)) for n, d in frames] == [(12, 0.5)] * replicas + [(20, 0.4)] * replicas
     table = (out / "size_scan.csv").read_text().splitlines()
     assert len(table) == 3 and table[1].startswith("12,0.5,")
     # the summary's error bars are per system, never a mean over different systems
     blocks = _strict(out / "summary.json")["estimates"]["by_group"]
-    assert [(b["label"], b["members"]) for b in blocks] == [("N = 12, d = 0.5", [0, 1]), ("N = 20, d = 0.4", [2, 3])]
+    assert [(b["label"], b["members"]) for b in blocks] == [("N = 12, d = 0.5", members[0]),
+                                                           ("N = 20, d = 0.4", members[1])]
     for block in blocks:
         height = block["quantities"]["mean_height"]
-        assert height["n"] == 2 and height["stderr"] is not None and height["method"] == "replicas"
-    assert "N = 12, d = 0.5 (members 0-1)" in text
+        assert height["n"] == replicas and height["value"] is not None
+        if replicas > 1:
+            assert height["stderr"] is not None and height["method"] == "replicas"
+        else:  # one replica: no error bar, and the note says how to get one
+            assert height["stderr"] is None and "--replicas" in height["stderr_note"]
+    assert f"N = 12, d = 0.5 (members {'0-1' if replicas > 1 else '0'})" in text
 
 
 SCAN_FILE = """
