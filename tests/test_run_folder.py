@@ -6,16 +6,14 @@ file has one permission mode.
 The runs are tiny (tens of spheres, tens of sweeps): the tests are about files, not physics.
 """
 
-import contextlib
-import io
 import json
 import os
 
 import numpy as np
 import pytest
+from cli_helpers import read_strict_json, run_cli
 
 from hsjax import jobs, outputs
-from hsjax.cli import main
 from hsjax.config import load_scene_file
 
 SMALL = ["--n", "20", "--diameter", "0.5", "--box", "2", "2", "4", "--max-sweeps", "30", "--window", "10",
@@ -37,13 +35,6 @@ every = 10
 """
 
 
-def _cli(argv):
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = main(argv)
-    return code, out.getvalue(), err.getvalue()
-
-
 def _snapshot(folder):
     """Every path under ``folder`` with its bytes (None for folders); {} if it does not exist."""
     state = {}
@@ -57,19 +48,11 @@ def _snapshot(folder):
     return state
 
 
-def _strict_json(path):
-    def refuse(token):
-        raise AssertionError(f"{path}: non-standard JSON token {token}")
-
-    with open(path) as handle:
-        return json.load(handle, parse_constant=refuse)
-
-
 def test_another_runs_folder_is_refused_then_overwritten(tmp_path):
     out = tmp_path / "run"
     scene = tmp_path / "sampled.toml"
     scene.write_text(SAMPLED)
-    assert _cli(["run", str(scene), "--out", str(out), "--replicas", "2", "--no-progress"])[0] == 0
+    assert run_cli(["run", str(scene), "--out", str(out), "--replicas", "2", "--no-progress"])[0] == 0
     assert (out / "samples.npz").is_file() and (out / "trajectory" / "member_001.gsd").is_file()
     (out / "notes.txt").write_text("the user's own file")
     before = _snapshot(out)
@@ -77,14 +60,14 @@ def test_another_runs_folder_is_refused_then_overwritten(tmp_path):
     # a second run into the same folder: refused, with the ways out, and nothing touched
     for argv in (["pour", *SMALL, "--out", str(out)],
                  ["run", str(scene), "--out", str(out), "--no-progress"]):
-        code, _, err = _cli(argv)
+        code, _, err = run_cli(argv)
         assert code == 2, err
         assert err.startswith("hsjax: error: --out:") and "already holds a run" in err
         assert "--overwrite" in err and "new folder" in err and len(err.strip().splitlines()) == 1
         assert _snapshot(out) == before
 
     # --overwrite: the old run's files go (samples, the second member's trajectory), the user's stay
-    code, _, err = _cli(["pour", *SMALL, "--out", str(out), "--overwrite"])
+    code, _, err = run_cli(["pour", *SMALL, "--out", str(out), "--overwrite"])
     assert code == 0, err
     assert not (out / "samples.npz").exists()
     assert not (out / "trajectory" / "member_001.gsd").exists()
@@ -99,7 +82,7 @@ def test_a_users_files_do_not_block_a_run(tmp_path):
     out = tmp_path / "study"
     out.mkdir()
     (out / "scene.toml").write_text(SAMPLED)
-    code, _, err = _cli(["run", str(out / "scene.toml"), "--out", str(out), "--no-progress"])
+    code, _, err = run_cli(["run", str(out / "scene.toml"), "--out", str(out), "--no-progress"])
     assert code == 0, err
     assert (out / "final.npz").is_file() and (out / "scene.toml").read_text() == SAMPLED
 
@@ -126,7 +109,7 @@ def test_a_run_failing_at_insertion_leaves_the_folder_as_it_was(tmp_path, exists
         out.mkdir()
         (out / "keep.txt").write_text("x")
     before = _snapshot(out)
-    code, _, err = _cli(["run", str(scene), "--out", str(out), "--no-progress"])
+    code, _, err = run_cli(["run", str(scene), "--out", str(out), "--no-progress"])
     assert code == 2 and err.startswith("hsjax: error:") and "Traceback" not in err
     assert out.exists() == exists  # a folder the run created is removed again
     assert _snapshot(out) == before  # no run.json describing outputs that do not exist
@@ -163,9 +146,9 @@ def test_an_interrupted_run_keeps_only_what_resumes_it(tmp_path):
                      chunk_hook=interrupt)
     # the recipe, the checkpoints and the progress record; no staged or partial outputs
     assert sorted(os.listdir(out)) == ["checkpoints", "progress.json", "run.json"]
-    code, _, err = _cli(["pour", *SMALL, "--out", str(out)])
+    code, _, err = run_cli(["pour", *SMALL, "--out", str(out)])
     assert code == 2 and "hsjax run --resume" in err
-    assert _cli(["run", "--resume", str(out), "--no-progress"])[0] == 0
+    assert run_cli(["run", "--resume", str(out), "--no-progress"])[0] == 0
     assert (out / "final.npz").is_file() and (out / "samples.npz").is_file()
     assert not [n for n in os.listdir(out) if n.startswith(outputs.STAGING_PREFIX)]
 
@@ -178,12 +161,12 @@ def test_thin_bed_shake_prints_undefined_values_and_writes_strict_json(tmp_path)
     bed = np.concatenate([layer, layer[[0, 5, 10, 15]] + [0.0, 0.0, 0.5]])  # and 4 on top of them
     np.savez(tmp_path / "bed.npz", positions=bed)
     out = tmp_path / "shake"
-    code, text, err = _cli(["shake", "--n", "20", "--diameter", "0.5", "--box", "2", "2", "4", "--cycles", "1",
+    code, text, err = run_cli(["shake", "--n", "20", "--diameter", "0.5", "--box", "2", "2", "4", "--cycles", "1",
                             "--passes", "10", "--from", str(tmp_path / "bed.npz"), "--no-progress",
                             "--out", str(out)])
     assert code == 0, err
     assert "bulk phi -" in text and "bulk region         undefined" in text
-    summary = _strict_json(out / "summary.json")
+    summary = read_strict_json(out / "summary.json")
     assert summary["bulk_packing_fraction"] is None and "thin" in summary["bulk_packing_fraction_note"]
     record = summary["protocols"][0]["records"][0]
     assert record["bulk_packing_fraction"] == [None] and "too thin" in record["bulk_packing_fraction_note"]
@@ -194,7 +177,7 @@ def test_every_output_file_has_one_mode(tmp_path):
     out = tmp_path / "run"
     scene = tmp_path / "sampled.toml"
     scene.write_text(SAMPLED)
-    assert _cli(["run", str(scene), "--out", str(out), "--no-progress", "--checkpoint-every", "10"])[0] == 0
+    assert run_cli(["run", str(scene), "--out", str(out), "--no-progress", "--checkpoint-every", "10"])[0] == 0
     modes = {}
     for root, _, files in os.walk(out):
         if "checkpoints" in os.path.relpath(root, out).split(os.sep):
@@ -210,18 +193,18 @@ def test_grouped_scan_overwrite_removes_the_old_systems(tmp_path):
     out = tmp_path / "scan"
     common = ["scan", "--box", "2", "2", "4", "--replicas", "1", "--max-sweeps", "20", "--window", "10",
               "--layout", "grouped", "--workers", "1", "--no-progress", "--out", str(out)]
-    assert _cli([*common, "--systems", "10:0.5,12:0.45"])[0] == 0
+    assert run_cli([*common, "--systems", "10:0.5,12:0.45"])[0] == 0
     assert (out / "system_01_n12").is_dir()
-    code, _, err = _cli([*common, "--systems", "10:0.5"])
+    code, _, err = run_cli([*common, "--systems", "10:0.5"])
     assert code == 2 and "already holds a run" in err
-    code, _, err = _cli([*common, "--systems", "10:0.5", "--overwrite"])
+    code, _, err = run_cli([*common, "--systems", "10:0.5", "--overwrite"])
     assert code == 0, err
     assert not (out / "system_01_n12").exists() and (out / "system_00_n10" / "final.npz").is_file()
     final = outputs.read_final(out / "final.npz")
     assert final["diameters"].shape == (1, 10) and np.allclose(final["diameters"], 0.5)
     assert final["labels"] == ["N = 10, d = 0.5"] and final["groups"].tolist() == [0]
     # a 10-sphere bed has no bulk region: the per-system statistics are null, with the reason
-    table = _strict_json(out / "summary.json")["size_scan"][0]["bulk_packing_fraction"]
+    table = read_strict_json(out / "summary.json")["size_scan"][0]["bulk_packing_fraction"]
     assert table["mean"] is None and table["std"] is None and table["note"] == "no member has a defined value"
 
 
@@ -237,7 +220,7 @@ def test_a_hard_killed_runs_staging_is_cleared(tmp_path):
     stale = out / f"{outputs.STAGING_PREFIX}{int(dead.stdout)}"
     stale.mkdir(parents=True)
     (stale / "final.npz").write_bytes(b"half-written")
-    code, _, err = _cli(["pour", *SMALL, "--out", str(out)])
+    code, _, err = run_cli(["pour", *SMALL, "--out", str(out)])
     assert code == 0, err
     assert not stale.exists() and (out / "final.npz").is_file()
     assert not [n for n in os.listdir(out) if n.startswith(outputs.STAGING_PREFIX)]

@@ -6,16 +6,13 @@ which is the hard case for the analysis (bulk values undefined with a reason, a 
 stated, everything else given).
 """
 
-import contextlib
-import io
-import json
 
 import gsd.hoomd
 import numpy as np
 import pytest
+from cli_helpers import read_strict_json, run_cli
 
 from hsjax import outputs
-from hsjax.cli import main
 
 BOX = ["--box", "2", "2", "4"]
 POUR = ["--max-sweeps", "400", "--window", "50"]
@@ -41,27 +38,12 @@ every = 10
 """
 
 
-def _cli(argv):
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = main(argv)
-    assert "Traceback" not in err.getvalue()
-    return code, out.getvalue(), err.getvalue()
-
-
-def _strict(path):
-    def refuse(token):
-        raise AssertionError(f"{path}: {token} is not JSON")
-
-    return json.loads(path.read_text(), parse_constant=refuse)
-
-
 def _analyse(folder, members, diameters):
     """``hsjax analyze FOLDER``; check every member with its own diameter, the bulk values null
     with a reason (thin beds), the region stated and the plots written. Returns analysis.json."""
-    code, _, err = _cli(["analyze", str(folder)])
+    code, _, err = run_cli(["analyze", str(folder)])
     assert code == 0, err
-    result = _strict(folder / "analysis" / "analysis.json")
+    result = read_strict_json(folder / "analysis" / "analysis.json")
     assert len(result["members"]) == members
     for member, d in zip(result["members"], diameters):
         assert member["reference_diameter"] == pytest.approx(d)
@@ -81,18 +63,18 @@ def _gsd_frames(path):
 
 def test_pour_then_analyze_then_gsd(tmp_path):
     out = tmp_path / "pour"
-    code, _, err = _cli(["pour", "--n", "30", "--diameter", "0.5", *BOX, *POUR, "--replicas", "2", *QUIET,
+    code, _, err = run_cli(["pour", "--n", "30", "--diameter", "0.5", *BOX, *POUR, "--replicas", "2", *QUIET,
                          "--out", str(out)])
     assert code == 0, err
     _analyse(out, 2, [0.5, 0.5])
     assert [(n, float(d.max())) for n, d in _gsd_frames(out / "final.gsd")] == [(30, 0.5), (30, 0.5)]
     # the next step: shake the poured bed, starting from the run folder's final.npz (member 0)
     shaken = tmp_path / "shaken"
-    code, _, err = _cli(["shake", "--from", str(out / "final.npz"), "--n", "30", "--diameter", "0.5", *BOX,
+    code, _, err = run_cli(["shake", "--from", str(out / "final.npz"), "--n", "30", "--diameter", "0.5", *BOX,
                          "--cycles", "1", "--passes", "5", *QUIET, "--out", str(shaken)])
     assert code == 0, err
     start = outputs.read_final(out / "final.npz")["positions"][0]
-    assert _strict(shaken / "summary.json")["overlaps"] == [0]
+    assert read_strict_json(shaken / "summary.json")["overlaps"] == [0]
     assert np.abs(outputs.read_final(shaken / "final.npz")["positions"][0] - start).max() < 1.0
 
 
@@ -100,9 +82,9 @@ def test_run_with_a_protocol_list_then_analyze(tmp_path):
     scene = tmp_path / "scene.toml"
     scene.write_text(SCENE_FILE)
     out = tmp_path / "run"
-    code, _, err = _cli(["run", str(scene), "--out", str(out), *QUIET])
+    code, _, err = run_cli(["run", str(scene), "--out", str(out), *QUIET])
     assert code == 0, err
-    summary = _strict(out / "summary.json")
+    summary = read_strict_json(out / "summary.json")
     assert [p["kind"] for p in summary["protocols"]] == ["pour", "shake", "sample"]
     _analyse(out, 1, [0.5])
     with np.load(out / "samples.npz") as samples:
@@ -112,7 +94,7 @@ def test_run_with_a_protocol_list_then_analyze(tmp_path):
 
 def test_anneal_two_schedules_then_analyze_per_schedule(tmp_path):
     out = tmp_path / "anneal"
-    code, text, err = _cli(["anneal", "--n", "20", "--diameter", "0.5", *BOX, "--replicas", "2",
+    code, text, err = run_cli(["anneal", "--n", "20", "--diameter", "0.5", *BOX, "--replicas", "2",
                             "--schedules", "constant:value=0.2,sweeps=150", "linear:start=0.4,end=0,sweeps=150",
                             "--quench", "50", "--chunk", "100", *QUIET, "--out", str(out)])
     assert code == 0, err
@@ -122,7 +104,7 @@ def test_anneal_two_schedules_then_analyze_per_schedule(tmp_path):
     assert groups["kind"] == "schedule" and [row["members"] for row in groups["rows"]] == [[0, 1], [2, 3]]
     final = outputs.read_final(out / "final.npz")
     assert final["groups"].tolist() == [0, 0, 1, 1] and len(set(final["labels"])) == 2
-    blocks = _strict(out / "summary.json")["estimates"]["by_group"]
+    blocks = read_strict_json(out / "summary.json")["estimates"]["by_group"]
     assert [b["members"] for b in blocks] == [[0, 1], [2, 3]]
     assert all(b["quantities"]["mean_height"]["n"] == 2 for b in blocks)
 
@@ -132,7 +114,7 @@ def test_scan_then_analyze_per_system_with_own_diameters(tmp_path, layout, repli
     """Both layouts; the grouped one with a single replica per system, where no statistic over
     replicas is defined: every command still ends cleanly and says why."""
     out = tmp_path / layout
-    code, text, err = _cli(["scan", "--systems", "12:0.5,20:0.4", *BOX, "--replicas", str(replicas), *POUR,
+    code, text, err = run_cli(["scan", "--systems", "12:0.5,20:0.4", *BOX, "--replicas", str(replicas), *POUR,
                             "--layout", layout, *QUIET, "--out", str(out)])
     assert code == 0, err
     assert "N = 12" in text and "N = 20" in text
@@ -148,7 +130,7 @@ def test_scan_then_analyze_per_system_with_own_diameters(tmp_path, layout, repli
     table = (out / "size_scan.csv").read_text().splitlines()
     assert len(table) == 3 and table[1].startswith("12,0.5,")
     # the summary's error bars are per system, never a mean over different systems
-    blocks = _strict(out / "summary.json")["estimates"]["by_group"]
+    blocks = read_strict_json(out / "summary.json")["estimates"]["by_group"]
     assert [(b["label"], b["members"]) for b in blocks] == [("N = 12, d = 0.5", members[0]),
                                                            ("N = 20, d = 0.4", members[1])]
     for block in blocks:
@@ -182,23 +164,23 @@ def test_a_size_scan_is_a_file(tmp_path):
     ``hsjax scan`` with the same settings; a key the scan would ignore is refused."""
     scene = tmp_path / "scan.toml"
     scene.write_text(SCAN_FILE)
-    code, _, err = _cli(["run", str(scene), "--out", str(tmp_path / "file"), *QUIET])
+    code, _, err = run_cli(["run", str(scene), "--out", str(tmp_path / "file"), *QUIET])
     assert code == 0, err
-    code, _, err = _cli(["scan", "--systems", "12:0.5,20:0.4", *BOX, "--seed", "4", "--replicas", "2",
+    code, _, err = run_cli(["scan", "--systems", "12:0.5,20:0.4", *BOX, "--seed", "4", "--replicas", "2",
                          "--window", "50", "--max-sweeps", "200", "--layout", "padded", *QUIET,
                          "--out", str(tmp_path / "command")])
     assert code == 0, err
     from_file, from_command = (outputs.read_final(tmp_path / name / "final.npz") for name in ("file", "command"))
     assert np.array_equal(from_file["positions"], from_command["positions"])
     assert from_file["labels"] == from_command["labels"] == ["N = 12, d = 0.5"] * 2 + ["N = 20, d = 0.4"] * 2
-    assert _strict(tmp_path / "file" / "summary.json")["size_scan"] == \
-        _strict(tmp_path / "command" / "summary.json")["size_scan"]
+    assert read_strict_json(tmp_path / "file" / "summary.json")["size_scan"] == \
+        read_strict_json(tmp_path / "command" / "summary.json")["size_scan"]
     for bad, message in ((SCAN_FILE.replace("seed = 4", "n = 30"), "n: not used by a size scan"),
                          (SCAN_FILE.replace('layout = "padded"', 'layout = "padded"\nworkers = 2'),
                           "scan.workers: sets the threads of the grouped layout"),
                          (SCAN_FILE.replace("[12, 0.5]", "[12, -0.5]"), "scan.systems[0][1] (diameter)"),
                          (SCAN_FILE.replace("[12, 0.5]", "[5000, 0.5]"), "scan.systems[0] (n = 5000")):
         scene.write_text(bad)
-        code, _, err = _cli(["run", str(scene), "--out", str(tmp_path / "bad"), *QUIET])
+        code, _, err = run_cli(["run", str(scene), "--out", str(tmp_path / "bad"), *QUIET])
         assert code == 2 and message in err, err
         assert not (tmp_path / "bad").exists()

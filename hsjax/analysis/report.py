@@ -48,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..io import json_ready
 from ._inputs import check_non_negative, check_positive, prepare_packings
 from ._run_folder import load_run
 from .coordination import THESIS_TOLERANCES, coordination_numbers
@@ -94,24 +95,6 @@ _MEMBER_PLOT_LIMIT = 16
 
 
 # ----------------------------------------------------------------------------- helpers
-
-
-def _json_ready(value):
-    """Convert NumPy values to JSON types; NaN and inf become null (strict JSON)."""
-    if isinstance(value, dict):
-        return {str(key): _json_ready(item) for key, item in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_ready(item) for item in value]
-    if isinstance(value, np.ndarray):
-        return _json_ready(value.tolist())
-    if isinstance(value, (np.bool_, bool)):
-        return bool(value)
-    if isinstance(value, (np.integer,)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        value = float(value)
-        return value if math.isfinite(value) else None
-    return value
 
 
 def _ensemble(values: list):
@@ -1140,10 +1123,10 @@ def analyze_run(run_dir, out_dir=None, **options) -> dict:
             figure.savefig(path, dpi=90)
             files.append(str(path.relative_to(out_dir)))
 
-    member_dicts = _json_ready(members)
+    member_dicts = json_ready(members)
     groups = None
     if grouped:
-        rows = _json_ready(_group_rows(member_dicts, packing))
+        rows = json_ready(_group_rows(member_dicts, packing))
         groups = {"kind": packing["group_kind"], "rows": rows}
         _write_group_csv(out_dir / "groups.csv", rows, tables["tolerances"])
         files.append("groups.csv")
@@ -1177,7 +1160,7 @@ def analyze_run(run_dir, out_dir=None, **options) -> dict:
             "no groups: final.npz has no groups or labels, and summary.json names no size-scan "
             "systems or anneal schedules"
         )
-    result = _json_ready(result)
+    result = json_ready(result)
     text = json.dumps(result, indent=1, allow_nan=False)
     temporary = out_dir / ".analysis.json.tmp"
     temporary.write_text(text)
