@@ -94,8 +94,10 @@ def plan(spec, target_error: Optional[float] = None, budget: Optional[float] = N
     scene says: a packing's spread cannot be measured before it has settled.
 
     Model. Cost: the pilot's seconds per member-sweep c (first chunks, which compile, left out).
-    Sample: error ``sqrt(C0 2 tau / (R n))`` with the pilot's within-member variance C0 and
-    tau_int (in samples), n = S / every; wall ``c R (P + E + S)`` plus the host's series time per
+    Sample: error ``sqrt((C0 2 tau / n + B) / R)`` with the pilot's within-member variance C0,
+    tau_int (in samples), n = S / every, and B the between-member variance of the member means
+    beyond what sampling explains (a non-ergodic bed's members differ; more sampling cannot
+    remove that part); wall ``c R (P + E + S)`` plus the host's series time per
     sample, with P the sweeps before sampling and E the equilibration (both paid per member).
     S is at least 100 tau_int samples (a reliable tau_int). Pour: error ``s / sqrt(R)`` with the
     pilot's spread s over members; wall ``c R P_max(R)``, P_max(R) the expected largest pass count
@@ -157,17 +159,44 @@ def plan(spec, target_error: Optional[float] = None, budget: Optional[float] = N
         n_tot = est["n"]
         rel = 0.5 * math.sqrt(2 * (2 * SOKAL_WINDOW * tau + 1) / max(n_tot, 1) + 2.0 / max(est["effective_samples"] or 1, 1))
 
+        # Members are independent packings, and each may sample its own part of configuration
+        # space (an athermal or glassy bed never leaves it): the between-member variance of the
+        # member means beyond what sampling explains, B = max(0, var(means) - C0 2 tau / n_pilot),
+        # does not fall with longer sampling, only with more members. Error^2 = (C0 2 tau / n + B) / R.
+        # It is counted only where the means' spread exceeds sampling by more than chance allows
+        # (var(means) / (C0 2 tau / n) above the chi^2 95 % point over its R - 1 degrees of
+        # freedom): an ergodic system's members differ by sampling alone, and charging it a
+        # between-member part that longer sampling would not show would overprice every option.
+        from scipy import stats
+
+        replica_se = est.get("replica_stderr")
+        between, ratio = 0.0, None
+        within_mean = variance * 2 * tau / n_pilot if n_pilot else 0.0
+        if replica_se is not None and pilot_replicas >= 2 and within_mean > 0:
+            spread = replica_se**2 * pilot_replicas
+            ratio = spread / within_mean
+            if ratio > stats.chi2.ppf(0.95, pilot_replicas - 1) / (pilot_replicas - 1):
+                between = spread - within_mean
+        pilot.update(between_member_variance=between, means_spread_over_sampling=ratio)
+        if between > 0:  # its own uncertainty: a variance from R - 1 degrees of freedom
+            dof_b = pilot_replicas - 1
+            lo_b, hi_b = (math.sqrt(dof_b / stats.chi2.ppf(q, dof_b)) for q in (0.975, 0.025))
+
         def predict(r, s_sweeps):
             n = s_sweeps // every
-            err = math.sqrt(variance * 2 * tau / (r * n)) if n else math.inf
+            err = math.sqrt((variance * 2 * tau / n + between) / r) if n else math.inf
             wall = c * r * (before + equilibrate + s_sweeps) + host_per_sample * r * n
             return err, wall
 
         for r in sorted(set(replicas) | {int(pilot_replicas)}):
             choices = []
             if target_error is not None:
-                n = math.ceil(variance * 2 * tau / (r * target_error**2)) if variance > 0 else min_samples
-                choices.append(max(n, min_samples) * every)
+                room = r * target_error**2 - between  # what sampling may still add at r members
+                if room > 0:
+                    n = math.ceil(variance * 2 * tau / room) if variance > 0 else min_samples
+                    choices.append(max(n, min_samples) * every)
+                else:  # no sampling length reaches the target with r members: the longest useful
+                    choices.append(min_samples * every)
             if budget is not None:
                 per = c * r * every + host_per_sample * r
                 n = int((budget - c * r * (before + equilibrate)) // per) if per > 0 else 0
@@ -175,12 +204,17 @@ def plan(spec, target_error: Optional[float] = None, budget: Optional[float] = N
                     choices.append(n * every)
             for s_sweeps in sorted(set(choices)):
                 err, wall = predict(r, s_sweeps)
+                low, high = err * (1 - 2 * rel), err * (1 + 2 * rel)
+                if between > 0 and between / r > 0.5 * err**2:  # the members' spread dominates
+                    low, high = err * lo_b, err * hi_b
                 rows.append(dict(replicas=r, sweeps=int(s_sweeps), samples=int(s_sweeps // every),
                                  equilibrate=equilibrate, predicted_error=err,
-                                 predicted_error_range=[err * (1 - 2 * rel), err * (1 + 2 * rel)],
-                                 predicted_wall_s=wall))
+                                 predicted_error_range=[low, high], predicted_wall_s=wall))
         notes.append(f"sampling: tau_int = {tau:.3g} samples (every {every} sweeps); at least {min_samples} "
                      "samples per member for a reliable tau_int")
+        if between > 0:
+            notes.append(f"the members' means differ by more than their sampling explains (between-member "
+                         f"variance {between:.3g}): only more members reduce that part of the error")
     else:
         opts = dict(POUR_DEFAULTS, **spec.protocols[index].options)
         passes = np.asarray(summary["protocols"][index]["passes"], np.float64)

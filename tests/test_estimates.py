@@ -204,3 +204,24 @@ def test_plan_refuses_bad_input_before_compiling(tmp_path, capsys):
             code = exc.code
         err = capsys.readouterr().err
         assert code == 2 and err.count("\n") == 1 and err.startswith("hsjax: error:") and words in err, (argv, err)
+
+
+def test_plan_charges_the_spread_of_members_that_never_mix():
+    """An athermal bed never leaves its packing: its members' mean heights differ by far more than
+    their own sampling explains, and no sampling length shrinks that spread. The plan must price
+    it (error^2 = (C0 2 tau / n + B) / R, with B from the pilot's members), so its predicted error
+    is at least the spread of the pilot's member means over sqrt(R), and it recommends more
+    members rather than more sampling."""
+    scene = thesis_scene(n=60, box=(0.9, 0.9, 3.0))
+    protocols = [ProtocolSpec("pour", dict(max_sweeps=3000, window=200, tolerance=2e-3)),
+                 ProtocolSpec("sample", dict(sweeps=400, every=20))]
+    spec = RunSpec(scene=scene, init=InitSpec("random", {}), protocols=protocols, seed=2, replicas=1)
+    result = planning.plan(spec, target_error=0.002, pilot_replicas=4, pilot_sweeps=400)
+    pilot = result["pilot"]
+    assert result["quantity"] == "sampled_mean_height"
+    assert pilot["means_spread_over_sampling"] > 10 and pilot["between_member_variance"] > 0
+    assert any("only more members" in note for note in result["notes"])
+    spread = pilot["estimate"]["replica_stderr"] * math.sqrt(4)  # sd of the pilot's member means
+    for row in result["rows"]:
+        assert row["predicted_error"] >= 0.99 * spread / math.sqrt(row["replicas"])
+    assert result["recommended"]["replicas"] >= 8
