@@ -175,6 +175,13 @@ class _Settings:
         values = cls._check(options, name)
         return cls(**values, given=tuple(k for k in values if k in cls.fields()))
 
+    def __init_subclass__(cls, **kwargs):
+        # every kind states its value rules (a classmethod _check(options, name) -> dict): a kind
+        # without them would accept any value, so it is refused when its class is made
+        super().__init_subclass__(**kwargs)
+        if not any("_check" in vars(c) for c in cls.__mro__ if c is not _Settings):
+            raise TypeError(f"{cls.__name__}: a settings kind must define _check (its value rules)")
+
     def __post_init__(self):
         fields = self.fields()
         if self.given is None:  # built directly: the keys that differ from their defaults were given
@@ -190,10 +197,6 @@ class _Settings:
         for key, value in values.items():
             object.__setattr__(self, key, value)
         object.__setattr__(self, "given", given)
-
-    @classmethod
-    def _check(cls, options: dict, name) -> dict:  # pragma: no cover - every kind has its own
-        raise NotImplementedError
 
     def _check_all(self, values: dict) -> None:
         """Checks of the values of every key, given or not (the defaults pass them)."""
