@@ -7,19 +7,22 @@ Shared by the job runner (:mod:`hsjax.jobs`, which writes a summary's tables) an
 
 from __future__ import annotations
 
-import math
 from typing import Optional
 
 import numpy as np
 
 from . import io as io_lib
+from .estimates import from_replicas
+
+ONE_MEMBER = "one member: no spread (run more replicas for an error bar)"
 
 __all__ = ["group_statistics", "size_scan_table", "schedule_table", "write_size_scan_csv"]
 
 
 def group_statistics(values, groups, num_groups: int) -> list:
     """Per group: mean, standard deviation (ddof 1), standard error, count, values (undefined
-    member values ignored).
+    member values ignored), from :func:`hsjax.estimates.from_replicas` (the one replica
+    statistic of the library).
 
     A statistic the group's values cannot define is None, and ``note`` says why (no defined
     value; one value has no spread), so that JSON outputs stay strict.
@@ -29,14 +32,11 @@ def group_statistics(values, groups, num_groups: int) -> list:
     for g in range(num_groups):
         v = values[np.asarray(groups) == g]
         v = v[~np.isnan(v)]
-        count = int(len(v))
-        std = float(np.std(v, ddof=1)) if count > 1 else None
-        entry = dict(mean=float(np.mean(v)) if count else None, std=std,
-                     sem=std / math.sqrt(count) if std is not None else None, count=count, values=v.tolist())
-        if count == 0:
-            entry["note"] = "no member has a defined value"
-        elif count == 1:
-            entry["note"] = "one member: no spread (run more replicas for an error bar)"
+        est = from_replicas(v, one_note=ONE_MEMBER)
+        entry = dict(mean=est.value, std=float(np.std(v, ddof=1)) if est.stderr is not None else None,
+                     sem=est.stderr, count=est.n, values=v.tolist())
+        if est.note:
+            entry["note"] = est.note
         out.append(entry)
     return out
 
