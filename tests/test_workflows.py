@@ -40,7 +40,11 @@ every = 10
 
 def _analyse(folder, members, diameters):
     """``hsjax analyze FOLDER``; check every member with its own diameter, the bulk values null
-    with a reason (thin beds), the region stated and the plots written. Returns analysis.json."""
+    with a reason (thin beds), the region stated and the plots written. Returns analysis.json.
+    The run itself must have left no overlap and no centre outside its walls (recounted from the
+    final positions in float64 by the summary)."""
+    summary = read_strict_json(folder / "summary.json")
+    assert summary["overlaps"] == [0] * members and summary["outside"] == [0] * members
     code, _, err = run_cli(["analyze", str(folder)])
     assert code == 0, err
     result = read_strict_json(folder / "analysis" / "analysis.json")
