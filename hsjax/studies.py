@@ -580,6 +580,13 @@ _MEMBER_FIELDS = {"passes", "converged", "amplitude", "stalled", "initial_bulk_p
                   "window", "last_window_drift", "previous_window_drift", "stopped_by", "expected_under_read"}
 
 
+def _scan_members(text: str, members) -> str:
+    """A job's note or warning with its own member numbers (0, 1, ...) put as the scan's."""
+    text = re.sub(r"member\(s\) \[([\d, ]+)\]",
+                  lambda m: "member(s) " + str([members[int(i)] for i in m.group(1).split(",")]), text)
+    return re.sub(r"\bmember (\d+):", lambda m: f"member {members[int(m.group(1))]}:", text)
+
+
 def _merge_results(results, sizes):
     """Merge one protocol's results of several jobs: per-member fields are concatenated, equal
     fields kept, and fields that differ between jobs become ``{"per_job": [...]}``."""
@@ -635,7 +642,7 @@ def _merge_summaries(systems, settings, recipe, summaries, wall, workers) -> dic
         machine=summaries[0]["machine"],
         **per_member,
     )
-    notes = [f"N = {systems[spec['system']][0]}: {s['bulk_packing_fraction_note']}"
+    notes = [f"N = {systems[spec['system']][0]}: {_scan_members(s['bulk_packing_fraction_note'], spec['members'])}"
              for spec, s in zip(job_specs, summaries) if s.get("bulk_packing_fraction_note")]
     if notes:
         summary["bulk_packing_fraction_note"] = "; ".join(dict.fromkeys(notes))
@@ -671,12 +678,8 @@ def _add_system_estimates(summary, systems, job_specs, runs, summaries, specs):
         blocks.append(dict(group=s, label=f"N = {n}, d = {d:g}", members=members, **block))
     summary["estimates"] = dict(by_group=blocks, note="per system: a mean over different systems would mix them; "
                                 "each system's cost is that of its (first) job")
-    def global_members(text, members):  # a job's warning names its own members 0..; the scan's numbers
-        return re.sub(r"member\(s\) \[([\d, ]+)\]",
-                      lambda m: "member(s) " + str([members[int(i)] for i in m.group(1).split(",")]), text)
-
     summary["warnings"] = list(dict.fromkeys(
-        f"N = {systems[spec['system']][0]}: {global_members(w, spec['members'])}"
+        f"N = {systems[spec['system']][0]}: {_scan_members(w, spec['members'])}"
         for spec, s in zip(job_specs, summaries) for w in s.get("warnings", [])))
 
 
