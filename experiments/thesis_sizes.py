@@ -46,6 +46,9 @@ def parser():
                    help="comma-separated n:d pairs (default the thesis's 64:0.75,125:0.55,216:0.45,"
                         "343:0.40,1000:0.3)")
     p.add_argument("--layout", choices=studies.LAYOUTS, default="auto", help="size-scan layout")
+    p.add_argument("--criterion", choices=("plateau", "passes"), default="plateau",
+                   help="plateau: stop each member once its mean height stops falling (capped at "
+                        "--max-sweeps); passes: run exactly --max-sweeps passes (plateau disabled)")
     return p
 
 
@@ -62,6 +65,16 @@ def parse_systems(text):
     return out
 
 
+def pour_protocol(s: dict, criterion: str) -> dict:
+    """The size scan's pour: the plateau criterion capped at ``max_sweeps``, or exactly
+    ``max_sweeps`` passes (``criterion="passes"``; the window then only sets the chunk)."""
+    if criterion == "passes":
+        return {"kind": "pour", "criterion": "passes", "max_sweeps": int(s["max_sweeps"]),
+                "chunk": int(s["window"])}
+    return {"kind": "pour", "window": int(s["window"]), "tolerance": float(s["tolerance"]),
+            "max_sweeps": int(s["max_sweeps"])}
+
+
 def main(argv=None) -> dict:
     args = parser().parse_args(argv)
     s = dict(REDUCED if args.reduced else FULL)
@@ -75,9 +88,7 @@ def main(argv=None) -> dict:
     folder = tc.run_folder(args.out, "thesis_sizes")
     t = time.perf_counter()
     result = studies.size_scan(systems, (3.0, 3.0, 5.0), replicas=int(s["replicas"]), seed=args.seed,
-                               protocols=[{"kind": "pour", "window": int(s["window"]),
-                                               "tolerance": float(s["tolerance"]),
-                                               "max_sweeps": int(s["max_sweeps"])}], layout=args.layout,
+                               protocols=[pour_protocol(s, args.criterion)], layout=args.layout,
                                out_dir=str(folder), overwrite=True)
     scan_s = time.perf_counter() - t
     box = result.box
@@ -105,7 +116,7 @@ def main(argv=None) -> dict:
                          "replicas": tables["replicas"]})
     analysis_s = time.perf_counter() - t
     payload = {"study": "thesis_sizes", "form": tc.form_label(args.reduced, s, REDUCED, FULL),
-               "settings": dict(s, layout=result.layout),
+               "settings": dict(s, layout=result.layout, criterion=args.criterion),
                    "seed": args.seed, "systems": rows, "trial_moves": result.summary.get("trial_moves"),
                    "run_folder": str(folder),
                    "wall_time_s": {"total": timer.total(), "size_scan_s": scan_s, "analysis_s": analysis_s,
