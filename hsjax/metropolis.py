@@ -49,9 +49,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import compacted, rules, space
 from . import neighbours as nbr_lib
 from . import rng as rng_lib
-from . import space
 from .scene import check_allocation
 from .state import (
     ERROR_CELL_OVERFLOW,
@@ -155,6 +155,22 @@ def _log_uniform(bits, dtype):
     return jnp.log(u)
 
 
+def rounded(values, sweep):
+    """``values``, as stored floats whatever consumes them.
+
+    XLA:CPU contracts a multiply feeding an add into one fused multiply-add when both land in the
+    same fusion, which rounds once instead of twice: ``r + (delta * xi)`` would then depend on how
+    a kernel happens to be fused. Passing the product through an integer XOR with a zero that the
+    compiler cannot prove (``min(sweep, 0)``; the sweep counter is never negative) ends the
+    float expression, so every kernel adds the same rounded displacement. Costs one integer op
+    per element.
+    """
+    int_type = jnp.uint64 if values.dtype == jnp.float64 else jnp.uint32
+    zero = jnp.minimum(jnp.asarray(sweep), 0).astype(int_type)
+    bits = jax.lax.bitcast_convert_type(values, int_type) ^ zero
+    return jax.lax.bitcast_convert_type(bits, values.dtype)
+
+
 def visiting_order(scene, order_key, sweep):
     """(N,) int32 uniform random permutation of one sweep (shared by an ensemble's members)."""
     return rng_lib.permutation(rng_lib.stream(order_key, sweep, rng_lib.STREAM_ORDER), scene.num_spheres)
@@ -170,6 +186,7 @@ def trial_draws(scene, member_key, sweep, max_move):
     dtype = scene.float_dtype
     displacement = jnp.asarray(max_move, dtype) * _cube_uniform(
         rng_lib.stream(member_key, sweep, rng_lib.STREAM_TRIAL), n, dtype)
+    displacement = rounded(displacement, sweep)
     if scene.thermal and scene.has_gravity:
         abits = jax.random.bits(rng_lib.stream(member_key, sweep, rng_lib.STREAM_ACCEPT), (n,), jnp.uint32)
         log_u = _log_uniform(abits, dtype)
@@ -181,22 +198,6 @@ def trial_draws(scene, member_key, sweep, max_move):
 def sweep_randomness(scene, order_key, member_key, sweep, max_move):
     """Random numbers of one sequential sweep of one member: ``(order, displacement, log_u)``."""
     return (visiting_order(scene, order_key, sweep),) + trial_draws(scene, member_key, sweep, max_move)
-
-
-def _wall_bounds(scene, radius, dtype):
-    """Lower/upper bounds of a centre with the given radius, shape radius.shape + (3,).
-
-    Returns ``None`` when the scene has no wall at all (fully periodic bulk)."""
-    lo_axes = [(not scene.periodic[0]), (not scene.periodic[1]), scene.has_floor]
-    hi_axes = [(not scene.periodic[0]), (not scene.periodic[1]), scene.has_ceiling]
-    if not any(lo_axes) and not any(hi_axes):
-        return None
-    box = scene.box.astype(dtype)
-    top = jnp.stack([box[0], box[1], scene.ceiling_height.astype(dtype)])
-    r = radius[..., None]
-    lo = jnp.where(jnp.asarray(lo_axes), r, -jnp.inf).astype(dtype)
-    hi = jnp.where(jnp.asarray(hi_axes), top - r, jnp.inf).astype(dtype)
-    return lo, hi
 
 
 # ----------------------------------------------------------------------------- sequential kernel
@@ -253,7 +254,7 @@ def _sequential_core(scene, order, displacement, log_u, positions, active, neigh
     contact2 = None if poly else (diameters[0, 0] ** 2).astype(dtype)
     bounds = None
     if not poly:
-        bounds = _wall_bounds(scene, 0.5 * diameters[0, 0], dtype)
+        bounds = rules.wall_bounds(scene, 0.5 * diameters[0, 0], dtype)
         if bounds is not None:
             bounds = (bounds[0][:, None], bounds[1][:, None])  # (3, 1)
     ez = jnp.asarray([0.0, 0.0, 1.0], dtype)[:, None]
@@ -335,7 +336,7 @@ def _sequential_core(scene, order, displacement, log_u, positions, active, neigh
         overlap = overlaps(trial)
         ok = ~overlap & x["act"]
         if poly:
-            b = _wall_bounds(scene, 0.5 * x["d_i"], dtype)
+            b = rules.wall_bounds(scene, 0.5 * x["d_i"], dtype)
             if b is not None:
                 lo, hi = jnp.moveaxis(b[0], -1, 0), jnp.moveaxis(b[1], -1, 0)  # (3,) + tail
                 ok &= ~jnp.any((trial < lo) | (trial > hi), axis=0)
@@ -406,9 +407,17 @@ def sequential_sweep(scene, order_key, member_keys, state: PackingState, params:
     sweep = state.sweep[0]
     order = visiting_order(scene, order_key, sweep)
     displacement, log_u = jax.vmap(lambda k, m: trial_draws(scene, k, sweep, m))(member_keys, params.max_move)
-    new_positions, accepted = _sequential_core(scene, order, displacement, log_u, state.positions,
-                                               state.active, state.neighbours, diameters, weights,
-                                               params)
+    if state.positions.shape[0] == 1 and state.neighbours.shape[-1] > 0:
+        # One packing with a list: own-move tests first, neighbours for the survivors only.
+        one = jax.tree_util.tree_map(lambda v: v[0], params)
+        new_one, accepted_one = compacted.compacted_sweep(
+            scene, order, displacement[0], log_u[0], state.positions[0], state.active[0],
+            state.neighbours[0], diameters[0], weights[0], one)
+        new_positions, accepted = new_one[None], accepted_one[None]
+    else:
+        new_positions, accepted = _sequential_core(scene, order, displacement, log_u, state.positions,
+                                                   state.active, state.neighbours, diameters, weights,
+                                                   params)
     if rebuilt is None:
         rebuilt = jnp.zeros(accepted.shape, bool)
     info = _info(scene, state, new_positions, state.active, weights, accepted, params, rebuilt)
@@ -526,7 +535,7 @@ def checkerboard_sweep_one(scene, cell_capacity: int, member_key, state: Packing
 
     poly = not scene.monodisperse
     radius = 0.5 * diameters.astype(dtype)
-    bounds = _wall_bounds(scene, radius, dtype)  # (N, 3) each or None
+    bounds = rules.wall_bounds(scene, radius, dtype)  # (N, 3) each or None
     contact_mono = (diameters[0] ** 2).astype(dtype)
     diam_pad = jnp.concatenate([diameters.astype(dtype), jnp.zeros((1,), dtype)])
     flat0 = jnp.concatenate([state.positions, jnp.full((1, 3), jnp.nan, dtype)]).reshape(-1)

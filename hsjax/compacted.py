@@ -1,0 +1,115 @@
+r"""The compacted sequential sweep of one packing: own-move tests first, neighbours for survivors.
+
+In one sequential sweep every sphere is visited exactly once, so when sphere ``i`` is visited its
+position is still the one it had when the sweep began. Everything a trial's fate depends on
+except its neighbours is therefore known before the sweep runs: the trial position ``wrap(r_i +
+delta xi)``, the floor / ceiling / side-wall tests and, under gravity, the Metropolis energy test
+(``dU = g w_i (z_i' - z_i)``, against ``-T* log u`` or, athermal, ``dU > 0``). This kernel
+
+1. evaluates those tests for all N visits at once (vector code, the same float operations as the
+   one-trial-per-step kernel of :mod:`hsjax.metropolis`, so the same bits),
+2. keeps the visits that pass, in visiting order (a stable compaction), and
+3. loops over those survivors only, testing each against its listed neighbours at their current
+   positions and writing it back when none overlaps.
+
+In an athermal pour about half of all trials are uphill and never reach step 3. The trajectory
+is bit-identical to the one-trial-per-step kernel and to the O(N^2) reference sweep
+(``tests/test_compacted.py``, ``tests/test_metropolis.py``).
+
+Only for one packing with a Verlet list (the ensemble kernel shares one visiting order across
+members, whose survivors differ; the list-free kernel has no gather to save).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from . import space
+from .rules import own_move_tests
+
+__all__ = ["GATHER_BLOCK", "compacted_sweep"]
+
+#: Neighbours gathered per block (XLA:CPU's gather fusion slows per element past ~100 elements).
+GATHER_BLOCK = 32
+
+
+def compacted_sweep(scene, order, displacement, log_u, positions, active, neighbours, diameters,
+                    weights, params):
+    """One sequential sweep of ONE packing through its Verlet list.
+
+    Args (N spheres, K neighbours):
+        order: (N,) int32 visiting order; displacement: (N, 3) trial move of the t-th visit
+            [length]; log_u: (N,) log of the acceptance uniforms (zeros when not drawn);
+        positions: (N, 3); active: (N,) bool; neighbours: (N, K) int32 (padding N);
+        diameters, weights: (N,); params: :class:`~hsjax.state.SweepParams` with scalar leaves.
+
+    Returns:
+        ``(new positions (N, 3), accepted () int32)``.
+    """
+    n = positions.shape[0]
+    dtype = positions.dtype
+    num_neighbours = neighbours.shape[-1]
+    if num_neighbours == 0:
+        raise ValueError("compacted_sweep: needs a Verlet list (capacity K >= 1); the list-free "
+                         "kernel is metropolis._sequential_core")
+    side, inverse_side = space.periodic_sides(scene.box, scene.periodic, dtype)
+    any_periodic = any(scene.periodic)
+    poly = not scene.monodisperse
+
+    # 1. Own-move tests of every visit (positions are those of the sweep's start).
+    old = positions[order]
+    trial = old + displacement
+    if any_periodic:
+        trial = space.wrap_kernel(trial, side, inverse_side)
+    threshold = None
+    if scene.thermal and scene.has_gravity:
+        threshold = -params.temperature * log_u
+    passes = own_move_tests(scene, old, trial, diameters[order], weights[order], threshold,
+                            params.gravity_strength)
+    passes &= active[order] & ~params.frozen
+
+    # 2. Stable compaction of the survivors (slots past the count are never read).
+    count = jnp.sum(passes, dtype=jnp.int32)
+    slot = jnp.where(passes, jnp.cumsum(passes, dtype=jnp.int32) - 1, n)  # n: dropped
+    sphere = jnp.full((n,), n, jnp.int32).at[slot].set(order.astype(jnp.int32), mode="drop")
+    target = jnp.zeros((n, 3), dtype).at[slot].set(trial, mode="drop")
+
+    flat = jnp.concatenate([positions, jnp.full((1, 3), jnp.nan, dtype)]).reshape(-1)
+    nbr_pad = jnp.concatenate([neighbours, jnp.full((1, num_neighbours), n, jnp.int32)])
+    axis3 = jnp.arange(3, dtype=jnp.int32)
+    if poly:
+        diam_pad = jnp.concatenate([diameters.astype(dtype), jnp.zeros((1,), dtype)])
+    else:
+        contact2 = (diameters[0] ** 2).astype(dtype)
+
+    def close(a, b, d_a, d_b):
+        """(…,) bool: centres a and b (…, 3) strictly closer than contact."""
+        dr = b - a
+        if any_periodic:
+            dr = space.minimum_image_kernel(dr, side, inverse_side)
+        r2 = jnp.sum(dr * dr, axis=-1)
+        if poly:
+            contact = 0.5 * (d_a + d_b)
+            return r2 < contact * contact
+        return r2 < contact2
+
+    # 3. Neighbour tests of the survivors, one per loop step.
+    def body(s, carry):
+        flat, accepted = carry
+        i = sphere[s]
+        t = target[s]
+        row = jax.lax.dynamic_index_in_dim(nbr_pad, i, keepdims=False)
+        d_i = diam_pad[i] if poly else None
+        overlap = jnp.zeros((), bool)
+        for lo_k in range(0, num_neighbours, GATHER_BLOCK):
+            nb = row[lo_k:lo_k + GATHER_BLOCK]
+            others = flat[3 * nb[:, None] + axis3[None, :]]
+            overlap |= jnp.any(close(t[None], others, d_i, diam_pad[nb] if poly else None))
+        ok = ~overlap
+        current = jax.lax.dynamic_slice_in_dim(flat, 3 * i, 3)
+        flat = jax.lax.dynamic_update_slice_in_dim(flat, jnp.where(ok, t, current), 3 * i, axis=0)
+        return flat, accepted + ok.astype(jnp.int32)
+
+    flat, accepted = jax.lax.fori_loop(0, count, body, (flat, jnp.zeros((), jnp.int32)))
+    return flat[: 3 * n].reshape(n, 3), accepted

@@ -1,0 +1,63 @@
+"""The rules a trial move must pass, written once for every kernel.
+
+A trial ``r_i' = r_i + delta xi`` of sphere ``i`` (Park 1990's move; docs/method.md) is accepted
+when it
+
+* stays inside every wall: floor ``z' >= r_i``, an optional ceiling ``z' <= h - r_i``, optional
+  side walls on non-periodic axes (touching a wall is allowed);
+* passes the Metropolis energy test under gravity, ``dU = g w_i (z' - z)`` with
+  ``w_i = m_i / (m_ref d_ref)``: accepted when ``dU <= 0`` or ``dU < -T* log u`` (athermal:
+  ``dU <= 0`` only), computed without division or exponentials so that ``T* = 0`` is exact;
+* overlaps no other sphere: every centre distance ``>= (d_i + d_j) / 2`` (touching allowed).
+
+The first two involve only the moving sphere (:func:`own_move_tests`); the third its neighbours.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+__all__ = ["wall_bounds", "own_move_tests"]
+
+
+def wall_bounds(scene, radius, dtype):
+    """Lower/upper bounds of a centre of the given radius, each ``radius.shape + (3,)``; ``None``
+    when the scene has no wall at all (fully periodic bulk)."""
+    lo_axes = [(not scene.periodic[0]), (not scene.periodic[1]), scene.has_floor]
+    hi_axes = [(not scene.periodic[0]), (not scene.periodic[1]), scene.has_ceiling]
+    if not any(lo_axes) and not any(hi_axes):
+        return None
+    box = scene.box.astype(dtype)
+    top = jnp.stack([box[0], box[1], scene.ceiling_height.astype(dtype)])
+    r = radius[..., None]
+    lo = jnp.where(jnp.asarray(lo_axes), r, -jnp.inf).astype(dtype)
+    hi = jnp.where(jnp.asarray(hi_axes), top - r, jnp.inf).astype(dtype)
+    return lo, hi
+
+
+def own_move_tests(scene, old, trial, diameters, weights, threshold, gravity_strength):
+    """The tests of a trial that involve no other sphere, for any leading shape.
+
+    Args:
+        old, trial: (..., 3) position before and trial position [length].
+        diameters, weights: (...) the moving sphere's diameter and ``m_i / (m_ref d_ref)``.
+        threshold: (...) ``-T* log u`` (thermal scenes under gravity), else ignored.
+        gravity_strength: () multiplier of g.
+
+    Returns:
+        (...) bool: True where the trial stays inside every wall and passes the energy test.
+    """
+    dtype = trial.dtype
+    ok = jnp.ones(trial.shape[:-1], bool)
+    bounds = wall_bounds(scene, 0.5 * diameters.astype(dtype), dtype)
+    if bounds is not None:
+        ok &= ~jnp.any((trial < bounds[0]) | (trial > bounds[1]), axis=-1)
+    if scene.has_gravity:
+        # (z' - z) * 1 * w: the factor 1 is the z row of the ensemble kernel's (3,) e_z product,
+        # kept so the two kernels round identically.
+        d_energy = (trial[..., 2] - old[..., 2]) * jnp.asarray(1.0, dtype) * (weights * gravity_strength)
+        if scene.thermal:
+            ok &= ~((d_energy > 0) & (d_energy >= threshold))
+        else:
+            ok &= ~(d_energy > 0)
+    return ok
