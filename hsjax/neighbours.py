@@ -55,6 +55,7 @@ __all__ = [
     "build_brute_force",
     "needs_rebuild",
     "max_displacement",
+    "densest_neighbour_count",
     "member_skin",
     "member_skin_numpy",
 ]
@@ -217,6 +218,13 @@ def allocate(scene, positions, active=None, *, margin: float = 1.3, minimum_dens
         counts_max = max(counts_max, int(counts.max(initial=0)))
         cell_max = max(cell_max, int(cell_counts.max(initial=0)))
     capacity = int(math.ceil(max(counts_max * margin, expected * 1.1))) + 2
+    if scene.monodisperse and scene.has_gravity:
+        # A bed under gravity densifies as it settles, and a capacity that grows part-way is a new
+        # static shape: a recompilation in the middle of a pour. No sphere of a settled bed can
+        # have more listed neighbours than a sphere of the densest packing (FCC) has within the
+        # same cutoff, so that count (plus 5 %) is allocated from the start.
+        d = float(np.asarray(scene.diameters)[0])
+        capacity = max(capacity, int(math.ceil(1.05 * densest_neighbour_count((d + skins[0]) / d))) + 1)
     capacity = min(capacity, max(n - 1, 1))
     cell_volume = side[0] * side[1] * side[2]
     expected_cell = minimum_density * 6.0 / math.pi / float(np.min(diam)) ** 3 * cell_volume * 1.15
@@ -230,6 +238,18 @@ def allocate(scene, positions, active=None, *, margin: float = 1.3, minimum_dens
     spec = NeighbourSpec(capacity=max(capacity, 1), grid=grid, cell_capacity=cell_capacity, cell_side=side)
     _check_memory(scene, spec, batch=pos.shape[0])
     return spec
+
+
+def densest_neighbour_count(cutoff_over_d: float) -> int:
+    """Spheres of diameter d whose centres lie strictly within ``cutoff_over_d * d`` of a sphere's
+    centre in the face-centred cubic packing (the densest, packing fraction 0.7405): 12 below
+    sqrt(2) d, 18 below sqrt(3) d, 42 below 2 d.
+    """
+    reach = int(math.ceil(cutoff_over_d * math.sqrt(2.0))) + 1
+    ijk = np.stack(np.meshgrid(*(np.arange(-reach, reach + 1),) * 3, indexing="ij"), -1).reshape(-1, 3)
+    ijk = ijk[(ijk.sum(axis=1) % 2 == 0) & np.any(ijk != 0, axis=1)]
+    r2 = 0.5 * np.sum(ijk.astype(np.float64) ** 2, axis=1)  # nearest neighbours (1, 1, 0): r = d
+    return int(np.sum(r2 < cutoff_over_d**2 * (1 - 1e-12)))
 
 
 # Scratch bytes per candidate a build row tests: its int32 id, float distance, mask and running count.

@@ -195,3 +195,19 @@ def test_host_neighbour_counts_by_kd_tree_equal_all_pairs(geometry):
     slow = neighbours._host_counts_all_pairs(pos, active, diam, box, scene.periodic, skin)
     assert fast.max() > 10
     np.testing.assert_array_equal(fast, slow)
+
+
+def test_densest_neighbour_count_is_the_fcc_shell_sum():
+    # FCC coordination shells: 12 at d, 6 at sqrt(2) d, 24 at sqrt(3) d, 12 at 2 d.
+    counts = [neighbours.densest_neighbour_count(x) for x in (1.0 + 1e-6, 1.2, 1.42, 1.74, 2.0 + 1e-6)]
+    assert counts == [12, 12, 18, 42, 54]
+    assert neighbours.densest_neighbour_count(1.0) == 0  # strictly within: contacts at exactly d excluded
+
+
+def test_pour_capacity_covers_the_densest_bed_from_the_start():
+    """A pour's list is sized for the settled bed at insertion: no capacity growth part-way."""
+    scene = thesis_scene(n=200)
+    spec = neighbours.allocate(scene, initial.random_insertion(scene, 0))
+    skin = scene.neighbour_skin
+    d = float(np.asarray(scene.diameters)[0])
+    assert spec.capacity >= neighbours.densest_neighbour_count((d + skin) / d)
