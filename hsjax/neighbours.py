@@ -549,10 +549,24 @@ def build(scene, positions, active, spec: NeighbourSpec, diameters=None):
 
 
 def max_displacement(scene, positions, reference_positions, active):
-    """Largest minimum-image displacement of an active sphere since the build [length]."""
+    """Largest displacement of an active sphere since the build, relative to the bed's common
+    drift [length].
+
+    What the list's validity needs is a bound on how much any pair distance can have shrunk,
+    ``|dr_i - dr_j|``. For every vector ``c``, ``|dr_i - dr_j| <= |dr_i - c| + |dr_j - c|``, so
+    twice ``max_i |dr_i - c|`` bounds it for any common shift ``c``. ``c = 0`` is the textbook
+    criterion; a falling bed moves together, and ``c`` = the midrange of the displacements on
+    each axis removes that common fall. The smaller of the two bounds is returned.
+    """
     side, inverse_side = space.periodic_sides(scene.box, scene.periodic, positions.dtype)
     dr = space.minimum_image_kernel(positions - reference_positions, side, inverse_side)
-    return jnp.sqrt(jnp.max(jnp.where(active, jnp.sum(dr * dr, axis=-1), 0.0)))
+    big = jnp.asarray(jnp.finfo(dr.dtype).max, dr.dtype)
+    mask = active[:, None]
+    centre = 0.5 * (jnp.max(jnp.where(mask, dr, -big), axis=0) + jnp.min(jnp.where(mask, dr, big), axis=0))
+    centre = jnp.where(jnp.any(active), centre, 0.0)
+    plain = jnp.max(jnp.where(active, jnp.sum(dr * dr, axis=-1), 0.0))
+    relative = jnp.max(jnp.where(active, jnp.sum((dr - centre) ** 2, axis=-1), 0.0))
+    return jnp.sqrt(jnp.minimum(plain, relative))
 
 
 def needs_rebuild(scene, positions, reference_positions, active, max_move, diameters=None):

@@ -7,12 +7,14 @@ holds diagnostics and never feeds back into the dynamics.
 
 from __future__ import annotations
 
+import enum
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 __all__ = [
+    "SweepError",
     "PackingState",
     "SweepParams",
     "SweepInfo",
@@ -23,24 +25,35 @@ __all__ = [
     "describe_error",
 ]
 
-# Error bits: data, never exceptions (they are set inside jitted, vmapped code).
-ERROR_NEIGHBOUR_OVERFLOW = 1  # a sphere had more neighbours than the list capacity
-ERROR_CELL_OVERFLOW = 2  # a checkerboard cell held more spheres than its capacity
-ERROR_NONFINITE = 4  # a non-finite coordinate appeared (never expected; checked every sweep)
-ERROR_MAX_MOVE = 8  # a sweep's delta was too large for the member's Verlet skin (2 sqrt(3) delta >= skin)
+class SweepError(enum.IntFlag):
+    """Error bits of a packing's state: data, never exceptions (they are set inside jitted,
+    vmapped code and read by the host between chunks). The state holds them as an int32 bitmask;
+    ``SweepError(int(state.error))`` names them."""
+
+    NEIGHBOUR_OVERFLOW = 1  # a sphere had more neighbours than the list capacity
+    CELL_OVERFLOW = 2  # a (checkerboard or build-time) cell held more spheres than its capacity
+    NONFINITE = 4  # a non-finite coordinate appeared (never expected; checked every sweep)
+    MAX_MOVE = 8  # a sweep's delta was too large for the member's Verlet skin (2 sqrt(3) delta >= skin)
+
+
+# The bits under their flat names (the kernels and drivers test them with ``&``).
+ERROR_NEIGHBOUR_OVERFLOW = int(SweepError.NEIGHBOUR_OVERFLOW)
+ERROR_CELL_OVERFLOW = int(SweepError.CELL_OVERFLOW)
+ERROR_NONFINITE = int(SweepError.NONFINITE)
+ERROR_MAX_MOVE = int(SweepError.MAX_MOVE)
+
+_DESCRIPTIONS = {
+    SweepError.NEIGHBOUR_OVERFLOW: "neighbour-list overflow",
+    SweepError.CELL_OVERFLOW: "cell overflow",
+    SweepError.NONFINITE: "non-finite coordinate",
+    SweepError.MAX_MOVE: "max_move too large for the neighbour skin (2 sqrt(3) delta >= skin)",
+}
 
 
 def describe_error(code: int) -> str:
     """Human-readable description of an error bitmask."""
-    names = []
-    if code & ERROR_NEIGHBOUR_OVERFLOW:
-        names.append("neighbour-list overflow")
-    if code & ERROR_CELL_OVERFLOW:
-        names.append("cell overflow")
-    if code & ERROR_NONFINITE:
-        names.append("non-finite coordinate")
-    if code & ERROR_MAX_MOVE:
-        names.append("max_move too large for the neighbour skin (2 sqrt(3) delta >= skin)")
+    flags = SweepError(int(code) & sum(int(f) for f in SweepError))
+    names = [text for flag, text in _DESCRIPTIONS.items() if flag in flags]
     return ", ".join(names) if names else "none"
 
 
