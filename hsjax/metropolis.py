@@ -89,7 +89,7 @@ GATHER_BLOCK = 32
 class Sampler(NamedTuple):
     """A pair of pure functions for one packing (blackjax style).
 
-    ``init(rng_key, scene, positions, active=None, spec=None) -> PackingState``;
+    ``init(rng_key, positions, active=None) -> PackingState``;
     ``step(rng_key, state, params=None, order_key=None) -> (PackingState, SweepInfo)``.
     """
 
@@ -458,6 +458,17 @@ def checkerboard_capacity(scene, positions) -> int:
     return capacity
 
 
+def checkerboard_capacity_for_scene(scene) -> int:
+    """Spheres per checkerboard cell that no non-overlapping configuration exceeds (+30 %), from
+    the scene alone (the densest packing of its smallest spheres in one cell)."""
+    grid = scene.cell_grid
+    box = np.asarray(scene.box, np.float64)
+    extent = np.array([box[0], box[1], box[2] if scene.periodic[2] else scene.insertion_height])
+    volume = float(np.prod(extent / np.asarray(grid)))
+    d_min = float(np.min(np.asarray(scene.diameters)))
+    return int(min(scene.num_spheres, math.ceil(1.3 * 0.7405 * volume / (math.pi / 6.0 * d_min**3)) + 2))
+
+
 def _colour_tables(grid):
     """(8, M) cell ids of each colour (padding = num_cells) and M."""
     ids = np.arange(grid[0] * grid[1] * grid[2]).reshape(grid)
@@ -702,33 +713,39 @@ def init(rng_key, scene, positions, active=None, spec=None) -> PackingState:
 
 
 def metropolis(scene, spec: Optional[nbr_lib.NeighbourSpec] = None, cell_capacity: int = 0) -> Sampler:
-    """The blackjax-style ``Sampler(init, step)`` for one packing of ``scene``.
+    """The blackjax-style ``Sampler(init, step)`` for one packing of ``scene``: two pure functions.
 
-    ``step(rng_key, state, params=None, order_key=None)`` rebuilds the neighbour list if needed and
-    makes one sweep. ``order_key`` defaults to ``rng_key`` (distinct streams); pass the ensemble's
-    order key to reproduce one member of an ensemble. For many packings use :mod:`hsjax.run`,
-    whose ensemble kernel is faster than ``vmap(step)``.
+    * ``init(rng_key, positions, active=None) -> PackingState``: builds the neighbour list of
+      ``positions`` (N, 3); the key is unused (the start is given) and kept for the API.
+    * ``step(rng_key, state, params=None, order_key=None) -> (PackingState, SweepInfo)``: rebuilds
+      the list if needed and makes one sweep. ``order_key`` (default ``rng_key``) draws the
+      visiting order; pass an ensemble's order key to reproduce one member of it. ``params``
+      default to the scene's (:func:`hsjax.state.default_params`).
+
+    Neither holds state between calls: the static capacities are fixed here, from ``spec`` or,
+    by default, from the scene alone (:func:`hsjax.neighbours.allocate_for_scene`: no
+    non-overlapping configuration overflows them), so ``step`` is the same function of its
+    arguments under ``jit`` and ``vmap`` and in any call order. For many packings use
+    :mod:`hsjax.run`, whose ensemble kernel is faster than ``vmap(step)``.
     """
-    spec_box = {"spec": spec}
+    if spec is None:
+        spec = nbr_lib.allocate_for_scene(scene)
+    if scene.strategy == "checkerboard" and cell_capacity == 0:
+        cell_capacity = checkerboard_capacity_for_scene(scene)
+    d, w = member_arrays(scene, 1)
 
-    def init_fn(rng_key, scene_, positions, active=None, spec_=None):
-        state, allocated = ensemble_init(scene_, positions, active, spec_ or spec_box["spec"])
-        spec_box["spec"] = allocated
+    def init_fn(rng_key, positions, active=None):
+        del rng_key
+        state, _ = ensemble_init(scene, positions, active, spec)
         return jax.tree_util.tree_map(lambda v: v[0], state)
 
     def step_fn(rng_key, state, params=None, order_key=None):
         if params is None:
             params = default_params(scene)
-        if spec_box["spec"] is None:
-            raise ValueError("step: call init first (it allocates the neighbour capacity)")
         order_key = rng_key if order_key is None else order_key
         batched = jax.tree_util.tree_map(lambda v: jnp.asarray(v)[None], (state, params))
-        d, w = member_arrays(scene, 1)
-        capacity = cell_capacity
-        if scene.strategy == "checkerboard" and capacity == 0:
-            capacity = checkerboard_capacity(scene, np.asarray(state.positions))
-        new_state, info = ensemble_sweep(scene, spec_box["spec"], order_key, jnp.asarray(rng_key)[None],
-                                         batched[0], batched[1], d, w, cell_capacity=capacity)
+        new_state, info = ensemble_sweep(scene, spec, order_key, jnp.asarray(rng_key)[None], batched[0],
+                                         batched[1], d, w, cell_capacity=cell_capacity)
         return jax.tree_util.tree_map(lambda v: v[0], (new_state, info))
 
     return Sampler(init=init_fn, step=step_fn)

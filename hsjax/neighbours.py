@@ -51,6 +51,7 @@ __all__ = [
     "auto_all_pairs",
     "NeighbourSpec",
     "allocate",
+    "allocate_for_scene",
     "build",
     "build_brute_force",
     "needs_rebuild",
@@ -250,6 +251,38 @@ def densest_neighbour_count(cutoff_over_d: float) -> int:
     ijk = ijk[(ijk.sum(axis=1) % 2 == 0) & np.any(ijk != 0, axis=1)]
     r2 = 0.5 * np.sum(ijk.astype(np.float64) ** 2, axis=1)  # nearest neighbours (1, 1, 0): r = d
     return int(np.sum(r2 < cutoff_over_d**2 * (1 - 1e-12)))
+
+
+def allocate_for_scene(scene, batch: int = 1, all_pairs=None) -> NeighbourSpec:
+    """Capacities that no hard-sphere configuration of ``scene`` can overflow, from the scene
+    alone (no positions: what a pure ``init`` / ``step`` pair needs, see
+    :func:`hsjax.metropolis.metropolis`).
+
+    ``K`` is the count of the densest packing within the cutoff (:func:`densest_neighbour_count`,
+    +5 %): for unequal spheres, of the smallest spheres around the largest. The build's cells get
+    room for the densest packing of the smallest spheres (+30 %). A configuration with overlaps
+    can still overflow; the build then flags it. :func:`allocate` sizes tighter from positions.
+    """
+    if all_pairs is None:
+        choice = scene.neighbour_list
+        all_pairs = auto_all_pairs(scene, batch) if choice == "auto" else choice == "all_pairs"
+    grid, side = _grid_for(scene)
+    n = scene.num_spheres
+    if all_pairs:
+        return NeighbourSpec(capacity=0, grid=grid, cell_capacity=0, cell_side=side)
+    diameters = np.asarray(scene.diameters, np.float64)
+    d_min, d_max = float(diameters.min()), float(diameters.max())
+    reach = 0.5 * (d_max + d_min) + float(scene.neighbour_skin)
+    capacity = min(max(n - 1, 1), int(math.ceil(1.05 * densest_neighbour_count(reach / d_min))) + 1)
+    cell_volume = side[0] * side[1] * side[2]
+    densest = 0.7405 * cell_volume / (math.pi / 6.0 * d_min**3)
+    cell_capacity = min(n, int(math.ceil(1.3 * densest)) + 2)
+    stencil = math.prod(3 if g >= 3 else 1 for g in grid)
+    if grid == (1, 1, 1) or stencil * cell_capacity >= n:
+        cell_capacity = 0  # brute force (see allocate)
+    spec = NeighbourSpec(capacity=max(capacity, 1), grid=grid, cell_capacity=cell_capacity, cell_side=side)
+    _check_memory(scene, spec, batch=batch)
+    return spec
 
 
 # Scratch bytes per candidate a build row tests: its int32 id, float distance, mask and running count.
