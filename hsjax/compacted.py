@@ -52,7 +52,7 @@ def compacted_sweep(scene, order, displacement, log_u, positions, active, neighb
     num_neighbours = neighbours.shape[-1]
     if num_neighbours == 0:
         raise ValueError("compacted_sweep: needs a Verlet list (capacity K >= 1); the list-free "
-                         "kernel is metropolis._sequential_core")
+                         "kernel is sequential.ensemble_core")
     side, inverse_side = space.periodic_sides(scene.box, scene.periodic, dtype)
     any_periodic = any(scene.periodic)
     poly = not scene.monodisperse

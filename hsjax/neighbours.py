@@ -1,5 +1,10 @@
 """Fixed-capacity Verlet neighbour lists, built through a cell list, with an overflow flag.
 
+This module owns the lists' whole life: :func:`allocate` (static capacities from positions on
+the host) or :func:`allocate_for_scene` (from the scene alone), :func:`build` /
+:func:`build_batch`, :func:`update` (rebuild, inside the jitted sweep, the members whose list may
+miss a contact) and :func:`grow` / :func:`regrow` (host side, after an overflow).
+
 Validity. Sphere ``j`` is listed for ``i`` when their minimum-image distance at build time is below
 ``(d_i + d_j) / 2 + skin``. During one sweep every sphere makes at most one trial move of length
 ``<= sqrt(3) delta`` (a cube of half-side ``delta``), so if ``D`` is the largest displacement of
@@ -35,6 +40,7 @@ closer than one cell side always lies in the same or adjacent cells, wherever th
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple, Tuple
 
@@ -44,7 +50,7 @@ import numpy as np
 
 from . import space
 from .scene import check_allocation, limit_cell_counts
-from .state import ERROR_CELL_OVERFLOW, ERROR_NEIGHBOUR_OVERFLOW
+from .state import ERROR_CELL_OVERFLOW, ERROR_MAX_MOVE, ERROR_NEIGHBOUR_OVERFLOW
 
 __all__ = [
     "ALL_PAIRS_MAX_SPHERES",
@@ -52,6 +58,10 @@ __all__ = [
     "NeighbourSpec",
     "allocate",
     "allocate_for_scene",
+    "build_batch",
+    "update",
+    "grow",
+    "regrow",
     "build",
     "build_brute_force",
     "needs_rebuild",
@@ -619,3 +629,66 @@ def move_too_large(scene, active, max_move, diameters=None):
     """True when even a fresh list cannot stay valid over one sweep: ``2 sqrt(3) delta >= skin``."""
     skin = scene.neighbour_skin if diameters is None else member_skin(scene, diameters, active)
     return 2.0 * math.sqrt(3.0) * max_move > skin * (1.0 - 1e-5)
+
+
+# ----------------------------------------------------------------------------- upkeep of a batch
+@functools.partial(jax.jit, static_argnames=("spec",))
+def build_batch(scene, positions, active, diameters, *, spec):
+    """Lists of a batch (module level, so it compiles once per scene statics, spec and B)."""
+    return jax.vmap(lambda p, a, d: build(scene, p, a, spec, d))(positions, active, diameters)
+
+
+def update(scene, spec: NeighbourSpec, state, params, diameters=None):
+    """Rebuild the Verlet list of each member of a batched state that needs it, before a sweep.
+
+    Args: ``state`` a batched :class:`~hsjax.state.PackingState`; ``params`` a
+    :class:`~hsjax.state.SweepParams` with (B,) leaves; ``diameters`` (B, N).
+    Returns ``(state, rebuilt (B,) bool)``.
+
+    A ``lax.cond`` whose predicate is batched runs both branches (it becomes a select), so the
+    members are visited by a ``lax.scan`` with a scalar ``cond`` each: only members whose list may
+    miss a contact pay for a build. The whole scan sits behind one more scalar ``cond`` on "any
+    member", so sweeps without rebuilds pay nothing. Rebuilding never changes a trajectory.
+    """
+    if spec.capacity == 0:
+        # All pairs: no list to keep valid, and no skin limits delta.
+        return state, jnp.zeros(state.sweep.shape, bool)
+    if diameters is None:
+        diameters = jnp.broadcast_to(scene.diameters, state.active.shape)
+    need = jax.vmap(lambda s, m, d: needs_rebuild(scene, s.positions, s.reference_positions,
+                                                           s.active, m, d))(state, params.max_move, diameters)
+    # A delta the member's skin cannot cover would leave even a fresh list invalid during the
+    # sweep: flag it (the driver raises) instead of risking a missed contact.
+    too_large = jax.vmap(lambda a, m, d: move_too_large(scene, a, m, d))(
+        state.active, params.max_move, diameters) & ~params.frozen
+    state = state._replace(error=state.error | jnp.where(too_large, ERROR_MAX_MOVE, 0).astype(jnp.int32))
+
+    def rebuild_one(member):
+        st, d = member
+        neighbours, error = build(scene, st.positions, st.active, spec, d)
+        return st._replace(neighbours=neighbours, reference_positions=st.positions, error=st.error | error)
+
+    def visit(carry, member):
+        st, d, flag = member
+        return carry, jax.lax.cond(flag, rebuild_one, lambda m: m[0], (st, d))
+
+    def rebuild_some(st):
+        return jax.lax.scan(visit, None, (st, diameters, need))[1]
+
+    state = jax.lax.cond(jnp.any(need), rebuild_some, lambda st: st, state)
+    return state, need
+
+
+def regrow(scene, spec: NeighbourSpec, state, diameters, error: int):
+    """Host side, after a chunk flagged an overflow: a larger spec (:func:`grow`) and the lists of
+    the batched ``state`` (the chunk's unchanged start) rebuilt with it, their overflow bits
+    cleared. Returns ``(spec, state)``; the caller reruns the chunk."""
+    n = scene.num_spheres
+    new_spec = grow(spec, error, n) if error & ERROR_NEIGHBOUR_OVERFLOW else spec
+    if error & ERROR_CELL_OVERFLOW and spec.cell_capacity > 0:
+        new_spec = grow(new_spec, ERROR_CELL_OVERFLOW, n)
+    neighbours, build_error = build_batch(scene, state.positions, state.active, diameters, spec=new_spec)
+    overflow = ERROR_NEIGHBOUR_OVERFLOW | ERROR_CELL_OVERFLOW
+    state = state._replace(neighbours=neighbours, reference_positions=state.positions,
+                           error=(state.error & ~overflow) | build_error)
+    return new_spec, state

@@ -107,7 +107,7 @@ class Ensemble:
 
 
 def _build_lists(scene, positions, active, diameters, *, spec):
-    return mp.build_batch_lists(scene, positions, active, diameters, spec=spec)
+    return nbr_lib.build_batch(scene, positions, active, diameters, spec=spec)
 
 
 def _ensemble_init(scene, positions, active, diameters, all_pairs=None):
@@ -410,18 +410,13 @@ class RunResult:
 
 
 def _regrow(ens: Ensemble, error: int) -> Ensemble:
-    """Bigger capacities after an overflow; rebuild the lists of the (unchanged) start state."""
+    """Bigger capacities after an overflow (:func:`hsjax.neighbours.regrow` for the lists; the
+    checkerboard's cells here); the state is the chunk's unchanged start."""
     n = ens.scene.num_spheres
-    spec = nbr_lib.grow(ens.spec, error, n) if error & ERROR_NEIGHBOUR_OVERFLOW else ens.spec
-    if error & ERROR_CELL_OVERFLOW and ens.spec.cell_capacity > 0:
-        spec = nbr_lib.grow(spec, ERROR_CELL_OVERFLOW, n)
+    spec, state = nbr_lib.regrow(ens.scene, ens.spec, ens.state, ens.diameters, error)
     cell_capacity = ens.cell_capacity
     if error & ERROR_CELL_OVERFLOW and ens.scene.strategy == "checkerboard":
         cell_capacity = min(n, int(math.ceil(cell_capacity * 1.5)) + 1)
-    state = ens.state
-    neighbours, build_error = _build_lists(ens.scene, state.positions, state.active, ens.diameters, spec=spec)
-    state = state._replace(neighbours=neighbours, reference_positions=state.positions,
-                           error=(state.error & ~OVERFLOW_BITS) | build_error)
     return dataclasses.replace(ens, state=state, spec=spec, cell_capacity=cell_capacity)
 
 

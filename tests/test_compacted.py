@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hsjax import compacted, initial, run
+from hsjax import compacted, initial, run, sequential
 from hsjax import metropolis as mp
 from hsjax.scene import Scene, thesis_scene
 from hsjax.state import default_params
@@ -64,7 +64,7 @@ def test_compacted_equals_one_trial_per_step_kernel(name):
     result = ens.state.positions[0]
     total = 0
     for order, disp, log_u in draws:
-        reference, accepted = mp._sequential_core(scene, order, disp[None], log_u[None], reference,
+        reference, accepted = sequential.ensemble_core(scene, order, disp[None], log_u[None], reference,
                                                   ens.state.active, ens.state.neighbours, ens.diameters,
                                                   ens.weights, batched)
         total += int(accepted[0])

@@ -75,6 +75,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from reference_sweep import reference_sweep
 
 from hsjax import initial, run, space
 from hsjax import metropolis as mp
@@ -747,7 +748,7 @@ def test_jammed_acceptance_matches_float64_reference():
     for sweep in range(3):
         order, disp, log_u = mp.sweep_randomness(scene, ens.order_key, ens.member_keys[0], jnp.int32(sweep),
                                                  scene.max_move)
-        ref, accepted = mp.reference_sweep(scene, np.asarray(order), np.asarray(disp), np.asarray(log_u), ref)
+        ref, accepted = reference_sweep(scene, np.asarray(order), np.asarray(disp), np.asarray(log_u), ref)
         assert accepted == int(res.infos["accepted"][sweep, 0]), sweep
     assert 0 < res.infos["accepted"][:3].sum() < 0.3 * 3 * scene.num_spheres
 
@@ -791,7 +792,7 @@ def test_jammed_float64_reference_trajectory(x64):
     for sweep in range(3):
         order, disp, log_u = mp.sweep_randomness(scene, ens.order_key, ens.member_keys[0], jnp.int32(sweep),
                                                  params.max_move[0])
-        ref, accepted = mp.reference_sweep(scene, np.asarray(order), np.asarray(disp), np.asarray(log_u), ref)
+        ref, accepted = reference_sweep(scene, np.asarray(order), np.asarray(disp), np.asarray(log_u), ref)
         state, info = mp.ensemble_sweep(scene, ens.spec, ens.order_key, ens.member_keys, state, params,
                                         ens.diameters, ens.weights)
         assert int(info.accepted[0]) == accepted
@@ -901,7 +902,7 @@ def test_from_array_accepts_float32_touching_and_floor_contact():
 
 def test_per_member_diameters_on_a_monodisperse_scene():
     """DEFECT: in a monodisperse scene the sequential kernel tests every member against member 0's
-    first diameter (``contact2 = diameters[0, 0] ** 2`` in ``metropolis._sequential_core``; the wall
+    first diameter (``contact2 = diameters[0, 0] ** 2`` in ``sequential.ensemble_core``; the wall
     bounds likewise); per-member diameters passed to ``make_ensemble`` are silently ignored for
     members 1.. (the checkerboard kernel honours them). Members 1-7 here ask for the scene's own
     diameter 1.0, member 0 for 0.5: members 1-7 end overlapping. Either honour them or refuse them

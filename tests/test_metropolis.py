@@ -2,8 +2,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from reference_sweep import reference_sweep
 
-from hsjax import initial, run
+from hsjax import initial, run, sequential
 from hsjax import metropolis as mp
 from hsjax import rng as rng_lib
 from hsjax.scene import Scene, thesis_scene
@@ -46,7 +47,7 @@ def test_kernel_matches_reference_trajectory(name, all_pairs, x64):
     for sweep in range(4):
         order, disp, log_u = mp.sweep_randomness(scene, ens.order_key, ens.member_keys[0], jnp.int32(sweep),
                                                  params.max_move[0])
-        ref, accepted_ref = mp.reference_sweep(scene, np.asarray(order), np.asarray(disp), np.asarray(log_u), ref)
+        ref, accepted_ref = reference_sweep(scene, np.asarray(order), np.asarray(disp), np.asarray(log_u), ref)
         state, info = mp.ensemble_sweep(scene, ens.spec, ens.order_key, ens.member_keys, state, params,
                                         ens.diameters, ens.weights)
         assert int(info.accepted[0]) == accepted_ref
@@ -66,7 +67,7 @@ def test_touching_allowed_closer_rejected():
 
     def move(dx):
         disp = jnp.zeros((1, 2, 3), jnp.float32).at[0, 0, 0].set(dx)  # first visited: sphere 1
-        new, acc = mp._sequential_core(scene, order, disp, log_u, ens.state.positions, ens.state.active,
+        new, acc = sequential.ensemble_core(scene, order, disp, log_u, ens.state.positions, ens.state.active,
                                        ens.state.neighbours, ens.diameters, ens.weights, params)
         return np.asarray(new[0, 1]), int(acc[0])
 
@@ -85,7 +86,7 @@ def test_floor_contact_exact():
     log_u = jnp.zeros((1, 1), jnp.float32)
     for dz, expected in ((-0.25, 1), (-0.2500001, 0)):
         disp = jnp.zeros((1, 1, 3), jnp.float32).at[0, 0, 2].set(dz)
-        new, acc = mp._sequential_core(scene, order, disp, log_u, ens.state.positions, ens.state.active,
+        new, acc = sequential.ensemble_core(scene, order, disp, log_u, ens.state.positions, ens.state.active,
                                        ens.state.neighbours, ens.diameters, ens.weights, params)
         assert int(acc[0]) == expected
         assert float(new[0, 0, 2]) >= 0.5

@@ -87,10 +87,21 @@ def test_needs_rebuild_threshold():
     active = jnp.ones(1000, bool)
     delta = float(scene.max_move)
     allowed = 0.5 * (scene.neighbour_skin - 2 * np.sqrt(3) * delta)
-    moved = pos.at[5, 0].add(0.9 * allowed)
+    # `allowed` is how far two spheres may each have moved towards each other: a pair distance
+    # may shrink by at most 2 * allowed.
+    moved = pos.at[5, 0].add(0.9 * allowed).at[6, 0].add(-0.9 * allowed)
     assert not bool(neighbours.needs_rebuild(scene, moved, pos, active, delta))
-    moved = pos.at[5, 0].add(1.1 * allowed)
+    moved = pos.at[5, 0].add(1.1 * allowed).at[6, 0].add(-1.1 * allowed)
     assert bool(neighbours.needs_rebuild(scene, moved, pos, active, delta))
+    # one sphere alone may move up to 2 * allowed: no pair can have closed by more
+    moved = pos.at[5, 0].add(1.9 * allowed)
+    assert not bool(neighbours.needs_rebuild(scene, moved, pos, active, delta))
+    moved = pos.at[5, 0].add(2.1 * allowed)
+    assert bool(neighbours.needs_rebuild(scene, moved, pos, active, delta))
+    # a common drift (the whole bed falling together) closes no pair at all
+    fallen = pos.at[:, 2].add(-10 * allowed)
+    assert not bool(neighbours.needs_rebuild(scene, fallen, pos, active, delta))
+    assert bool(neighbours.needs_rebuild(scene, fallen.at[5, 2].add(-2.1 * allowed), pos, active, delta))
     # a displacement across the periodic face is measured by minimum image
     wrapped = pos.at[5, 0].set(pos[5, 0] + 3.0)
     assert not bool(neighbours.needs_rebuild(scene, wrapped, pos, active, delta))
