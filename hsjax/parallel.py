@@ -20,7 +20,16 @@ own block, which gives the same numbers: per-member results never depend on the 
 the same for every member). :func:`chunk_collectives` lists the cross-device operations of the
 compiled chunk (the tests assert there are none).
 
-B must be a multiple of the device count. ``shard_ensemble(ens, pad=True)`` instead appends
+**By default** (:func:`split_ensemble`, which the job runner :mod:`hsjax.jobs` applies to every
+run when there is more than one local device) an ensemble of B members uses
+``ceil(B / ceil(B / D))`` of the D local devices (as few as give the same members per device: B = 5
+on 4 devices uses 3) and keeps its size B. When B is a multiple of that count it is
+:func:`shard_ensemble`; otherwise the ensemble stays on the default device and every chunk is
+padded with duplicates of the last member up to the next multiple, run sharded, and cut back to
+the B real members (a copy of the state per chunk, against a chunk's worth of sweeps), so every
+result, trace and checkpoint has B members whatever the device count.
+
+For :func:`shard_ensemble` itself B must be a multiple of the device count. ``shard_ensemble(ens, pad=True)`` instead appends
 *duplicates* of the last member up to the next multiple (``Ensemble.size`` grows; the real
 members are ``0 .. B - 1`` and :func:`unshard_ensemble` drops the rest). Duplicates rather than
 members with every sphere inactive: a duplicate behaves exactly like a real member, so it
@@ -64,6 +73,8 @@ __all__ = [
     "shard_ensemble",
     "unshard_ensemble",
     "pad_members",
+    "member_devices",
+    "split_ensemble",
     "run_chunk_sharded",
     "chunk_collectives",
     "hlo_collectives",
@@ -107,6 +118,43 @@ def pad_members(ens: run_lib.Ensemble, size: int) -> run_lib.Ensemble:
         return ens
     index = np.concatenate([np.arange(batch), np.full(size - batch, batch - 1)])
     return run_lib.select_members(ens, index)
+
+
+def member_devices(batch: int, devices: Optional[Sequence] = None) -> list:
+    """The devices :func:`split_ensemble` spreads ``batch`` members over.
+
+    The first ``ceil(B / ceil(B / D))`` of the D ``devices`` (default ``jax.local_devices()``): as
+    many as keep the largest number of members per device, ``ceil(B / D)``, so no more padding
+    duplicates run than needed (B = 3 on 2 devices: 2 devices, one duplicate; B = 5 on 4: 3
+    devices, one duplicate; B = 1: one device).
+    """
+    if isinstance(batch, bool) or not isinstance(batch, (int, np.integer)) or batch < 1:
+        raise ValueError(f"batch: expected an integer >= 1, got {batch!r}")
+    devs = list(jax.local_devices() if devices is None else devices)
+    if not devs:
+        raise ValueError("devices: expected at least one device, got an empty sequence")
+    per_device = math.ceil(batch / len(devs))
+    return devs[: math.ceil(batch / per_device)]
+
+
+def split_ensemble(ens: run_lib.Ensemble, devices: Optional[Sequence] = None) -> run_lib.Ensemble:
+    """``ens`` set to run its members over :func:`member_devices` (see the module doc), size kept.
+
+    Returns ``ens`` itself when it is already sharded or one device would run it all. When B is a
+    multiple of the device count the result is :func:`shard_ensemble`; otherwise its arrays stay
+    where they are, ``sharding`` names the member sharding of the padded ensemble, and
+    :func:`run_chunk_sharded` pads each chunk with duplicates of the last member and cuts the
+    outputs back to B (bit-identical to the one-device run, like every sharded run).
+    """
+    if ens.sharding is not None:
+        return ens
+    devs = member_devices(ens.size, devices)
+    if len(devs) == 1:
+        return ens
+    if ens.size % len(devs) == 0:
+        return shard_ensemble(ens, devs)
+    members, _, _ = _member_shardings(member_mesh(devs))
+    return dataclasses.replace(ens, sharding=members)
 
 
 def _member_shardings(mesh):
@@ -208,13 +256,42 @@ def run_chunk_sharded(ens: run_lib.Ensemble, table, monitor=None, monitor_state=
     with leading B) and, if they were moved (after a reallocation), the state and member arrays
     with ``P("members")`` (``device_put`` of an array already placed so is free), then runs each
     device's members. Returns ``(state, monitor_state, infos)`` sharded the same way.
+
+    An ensemble of :func:`split_ensemble` whose B is not a multiple of the device count is padded
+    for the chunk with duplicates of its last member (:func:`pad_members`); the outputs are then its
+    B real members, on the default device.
     """
     if ens.sharding is None:
         raise ValueError("ens: not sharded (ens.sharding is None); use hsjax.parallel.shard_ensemble")
     if np.shape(table.temperature)[1:] != (ens.size,):
         raise ValueError(f"table: expected (length, B = {ens.size}) leaves, got {np.shape(table.temperature)}")
+    batch = ens.size
+    padded, table, monitor_state = _padded_chunk(ens, table, monitor_state)
     fn = _sharded_chunk(ens.sharding.mesh, ens.spec, ens.cell_capacity, ens.independent_orders, monitor)
-    return fn(*_sharded_arguments(ens, table, monitor_state, start_index))
+    state, monitor_state, infos = fn(*_sharded_arguments(padded, table, monitor_state, start_index))
+    if padded is ens:
+        return state, monitor_state, infos
+    # the real members back on the default device (the next chunk pads them again)
+    device = jax.local_devices()[0]
+    first = lambda tree, axis=0: jax.tree_util.tree_map(  # noqa: E731
+        lambda x: jax.lax.slice_in_dim(jax.device_put(x, device), 0, batch, axis=axis), tree)
+    return first(state), first(monitor_state), first(infos, axis=1)
+
+
+def _padded_chunk(ens: run_lib.Ensemble, table, monitor_state):
+    """``(ens, table, monitor_state)`` of an ensemble whose B is not a multiple of its mesh (see
+    :func:`split_ensemble`) padded with duplicates of the last member to the next multiple
+    (unchanged when B divides evenly)."""
+    batch, count = ens.size, ens.sharding.mesh.devices.size
+    if batch % count == 0:
+        return ens, table, monitor_state
+    slots = count * math.ceil(batch / count)
+    index = np.concatenate([np.arange(batch), np.full(slots - batch, batch - 1)])
+    padded = dataclasses.replace(pad_members(ens, slots), sharding=ens.sharding)
+    if monitor_state is not None:
+        _check_members(monitor_state, batch, "monitor_state")
+        monitor_state = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[index], monitor_state)
+    return padded, jax.tree_util.tree_map(lambda x: jnp.asarray(x)[:, index], table), monitor_state
 
 
 run_lib.register_sharded_runner(run_chunk_sharded)  # run.run_chunk dispatches sharded ensembles here
@@ -229,8 +306,9 @@ def chunk_collectives(ens: run_lib.Ensemble, length: int, monitor=None, monitor_
     if ens.sharding is None:
         raise ValueError("ens: not sharded (ens.sharding is None); use hsjax.parallel.shard_ensemble")
     table = run_lib.member_table(ens, length)
+    padded, table, monitor_state = _padded_chunk(ens, table, monitor_state)
     fn = _sharded_chunk(ens.sharding.mesh, ens.spec, ens.cell_capacity, ens.independent_orders, monitor)
-    return hlo_collectives(fn.lower(*_sharded_arguments(ens, table, monitor_state, 0)).compile().as_text())
+    return hlo_collectives(fn.lower(*_sharded_arguments(padded, table, monitor_state, 0)).compile().as_text())
 
 
 def hlo_collectives(text: str) -> list:
