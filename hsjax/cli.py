@@ -14,6 +14,11 @@
 Every input error is reported as one line ``hsjax: error: ...`` naming the parameter and its valid
 range, with exit status 2, before anything is compiled; no traceback from inside JAX reaches the
 user.
+
+Every core by default: before JAX starts, the command gives JAX's CPU backend one device per
+usable core (``--cores N`` or ``HSJAX_CORES=N`` choose another count; a count already fixed by
+``JAX_NUM_CPU_DEVICES`` or ``XLA_FLAGS`` is kept), and the job runner splits the members over
+them; the results are the same bit for bit (:mod:`hsjax.devices`).
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import argparse
 import os
 import sys
 
+from .devices import CORES_VARIABLE, cli_cores
 from .settings import SIZE_SCAN_MAX_SWEEPS, AnnealSettings, ShakeSettings
 
 __all__ = ["build_parser", "main"]
@@ -162,6 +168,13 @@ def _add_outputs(parser):
     _add_overwrite(parser)
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.add_argument("--no-progress", action="store_true")
+    _add_cores(parser)
+
+
+def _add_cores(parser):
+    parser.add_argument("--cores", type=_count("--cores"), default=None,
+                        help="CPU devices for JAX, the members split over them (default: one per usable "
+                        f"core, or ${CORES_VARIABLE}; results are the same for any count)")
 
 
 def _add_overwrite(parser):
@@ -229,10 +242,11 @@ def build_parser() -> argparse.ArgumentParser:
     scan.add_argument("--dtype", choices=("float32", "float64"), default="float32")
     scan.add_argument("--layout", choices=("auto", "padded", "grouped"), default="auto",
                       help="padded: one ensemble, every member padded to the largest N; grouped: one "
-                      "ensemble per system, run side by side in threads; auto (default): grouped on a "
-                      "CPU, padded on an accelerator")
+                      "ensemble per system, the systems in turn, each split over the cores (with --workers: "
+                      "side by side in threads); auto (default): grouped on a CPU, padded on an accelerator")
     scan.add_argument("--workers", type=_count("--workers"), default=None,
-                      help="grouped layout: jobs run at once in threads (default the CPU count)")
+                      help="grouped layout: jobs run at once in threads, each on one core (default: no "
+                      "threads, each system split over the --cores devices)")
     _add_pour_args(scan, max_sweeps=SCAN_MAX_SWEEPS)
     _add_outputs(scan)
 
@@ -257,6 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_overwrite(run)
     run.add_argument("--json", action="store_true", help="print the summary as JSON")
     run.add_argument("--no-progress", action="store_true")
+    _add_cores(run)
 
     plan = sub.add_parser("plan", help="run a short timed pilot of a scene file and print the cheapest "
                           "settings (replicas, sweeps, tolerance) that meet --target-error or fit --budget")
@@ -273,6 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
                       "main one: Z, the floor contact density, or the bulk packing fraction)")
     plan.add_argument("--json", action="store_true", help="print the plan as JSON")
     plan.add_argument("--no-progress", action="store_true")
+    _add_cores(plan)
 
     try:
         from .analysis.report import add_analyze_command
@@ -333,7 +349,8 @@ def _print_summary(summary: dict) -> None:
                  f"{summary['init']['seconds']:.2f} s)")
     rate = summary.get("trial_moves_per_second")
     if rate:
-        lines.append(f"trial moves / s     {rate:.3g}")
+        devices = (summary.get("machine") or {}).get("devices")
+        lines.append(f"trial moves / s     {rate:.3g}" + (f" (on {devices} devices)" if devices and devices > 1 else ""))
     lines += _estimate_lines(summary)
     for warning in summary.get("warnings") or []:
         lines.append(f"warning             {warning}")
@@ -681,6 +698,12 @@ def _run_plan(args) -> dict:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if hasattr(args, "cores"):  # the commands that run sweeps; before anything starts JAX's backend
+        try:
+            cli_cores(args.cores)
+        except ValueError as exc:
+            print(f"hsjax: error: {exc}", file=sys.stderr)
+            return 2
     if getattr(args, "dtype", None) == "float64":
         import jax
 
