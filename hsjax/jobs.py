@@ -11,6 +11,11 @@ energy file ``mc3d.erg`` (``trace_every = 1`` gives every pass).
 Checkpoints are written between chunks every ``checkpoint_every`` sweeps, at the end of every
 protocol, and on Ctrl-C (the last completed chunk), so a run killed hard loses at most one
 checkpoint interval.
+
+Every core: a job splits its members over the local devices (``devices``, default all of them;
+:func:`hsjax.parallel.split_ensemble`), so with several CPU devices (:func:`hsjax.use_cores`;
+the ``hsjax`` command sets one per core) B members run on several cores at once. The split
+changes no bit of any member, trace or checkpoint, and a run may resume on another device count.
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ from typing import Callable, List, Optional
 import jax
 import numpy as np
 
-from . import __version__, initial, outputs, tables
+from . import __version__, initial, outputs, parallel, tables
 from . import checkpoint as ckpt_lib
 from . import io as io_lib
 from . import protocols as protocols_lib
@@ -38,7 +43,7 @@ from . import settings as settings_lib
 from .config import ProtocolSpec, RunSpec, check_protocols, scene_from_dict, spec_to_dict
 
 __all__ = ["initial_positions", "execute", "run_job", "resume", "bulk_summary", "TraceRecorder",
-           "recipe_fingerprint", "run_fingerprint"]
+           "recipe_fingerprint", "run_fingerprint", "split_over_devices", "devices_used"]
 
 CHECKPOINT_FOLDER = outputs.CHECKPOINT_FOLDER
 
@@ -346,12 +351,32 @@ def _trace_every(protocol, trace_every):
 
 
 # ----------------------------------------------------------------------------- the job
+def _check_devices(devices):
+    if devices is not None and (isinstance(devices, bool) or not isinstance(devices, (int, np.integer))
+                                or devices < 1):
+        raise ValueError(f"devices: expected an integer >= 1 (local devices to split the members over) or "
+                         f"None (all {jax.local_device_count()}), got {devices!r}")
+
+
+def split_over_devices(ens, devices: Optional[int] = None):
+    """``ens`` split over the first ``devices`` local devices (None: all of them) by
+    :func:`hsjax.parallel.split_ensemble`; ``devices = 1`` keeps it on one device."""
+    _check_devices(devices)
+    local = jax.local_devices()
+    return parallel.split_ensemble(ens, local if devices is None else local[: int(devices)])
+
+
+def devices_used(ens) -> int:
+    """How many devices run ``ens``'s chunks (1 when it is not split)."""
+    return 1 if ens.sharding is None else int(ens.sharding.mesh.devices.size)
+
+
 class _Job:
     """A resumable run of a protocol list on one ensemble (host object)."""
 
     def __init__(self, ens, protocols, *, recipe, folder: Optional[outputs.RunFolder], progress, trace_every,
-                 checkpoint_every, chunk_hook, init_seconds=0.0, checkpoint_dir=None):
-        self.ens = ens
+                 checkpoint_every, chunk_hook, init_seconds=0.0, checkpoint_dir=None, devices=None):
+        self.ens = split_over_devices(ens, devices)
         self.protocols = list(protocols)
         self.recipe = recipe
         self.folder = folder
@@ -571,7 +596,8 @@ class _Job:
             overlaps=[c["overlaps"] for c in check],
             outside=[c["outside"] for c in check],
             machine=dict(platform=platform.platform(), processor=platform.processor(),
-                         jax_backend=jax.default_backend(), cpu_count=os.cpu_count()),
+                         jax_backend=jax.default_backend(), cpu_count=os.cpu_count(),
+                         devices=devices_used(ens)),
         )
         summary.update(bulk_summary(scene, final, active, member_d if padded else None))
         self._add_estimates(summary, scene, final, member_d, active)
@@ -668,7 +694,7 @@ def open_folder(out_dir, recipe: dict, *, overwrite: bool = False,
 
 def run_job(ens, protocols, *, recipe: dict, out_dir: Optional[str] = None, progress: bool = True,
             trace_every: int = 100, checkpoint_every: int = 0, chunk_hook: Optional[Callable] = None,
-            init_seconds: float = 0.0, overwrite: bool = False) -> dict:
+            init_seconds: float = 0.0, overwrite: bool = False, devices: Optional[int] = None) -> dict:
     """Run ``protocols`` (a list of :class:`~hsjax.config.ProtocolSpec`) on a prepared ensemble.
 
     Args:
@@ -682,28 +708,32 @@ def run_job(ens, protocols, *, recipe: dict, out_dir: Optional[str] = None, prog
         checkpoint_every: checkpoint every this many sweeps (0: never; needs ``out_dir``).
         chunk_hook: ``chunk_hook(job)`` after every chunk (tests, monitoring).
         overwrite: remove another run's files from ``out_dir`` first.
+        devices: local devices to split the members over (None: all; 1: one; see the module
+            doc); the results are the same bit for bit.
 
     Returns:
         the summary dict (also written to ``summary.json``).
     """
     if isinstance(trace_every, bool) or int(trace_every) < 1:
         raise ValueError(f"trace_every: expected an integer >= 1, got {trace_every!r}")
+    _check_devices(devices)
     if int(checkpoint_every or 0) < 0:
         raise ValueError(f"--checkpoint-every: expected an integer >= 0, got {checkpoint_every!r}")
     return run_job_outcome(ens, protocols, recipe=recipe, out_dir=out_dir, progress=progress, trace_every=trace_every,
                     checkpoint_every=checkpoint_every, chunk_hook=chunk_hook, init_seconds=init_seconds,
-                    overwrite=overwrite)[0]
+                    overwrite=overwrite, devices=devices)[0]
 
 
 def run_job_outcome(ens, protocols, *, recipe, out_dir, progress, trace_every, checkpoint_every, chunk_hook,
-                    init_seconds, overwrite=False, parent=None, name=None):
+                    init_seconds, overwrite=False, parent=None, name=None, devices=None):
     """:func:`run_job`, returning ``(summary, job)``: the job keeps the final ensemble, samples
     and trace a study merges. With ``parent`` (a study's :class:`~hsjax.outputs.RunFolder`) the
     job's folder is ``parent.child(name)`` and commits with its study."""
     recipe = dict(recipe, trace_every=int(trace_every))
     folder = open_folder(out_dir, recipe, overwrite=overwrite, parent=parent, name=name)
     job = _Job(ens, protocols, recipe=recipe, folder=folder, progress=progress, trace_every=trace_every,
-               checkpoint_every=checkpoint_every, chunk_hook=chunk_hook, init_seconds=init_seconds)
+               checkpoint_every=checkpoint_every, chunk_hook=chunk_hook, init_seconds=init_seconds,
+               devices=devices)
     with outputs.aborting(folder):
         return job.run(), job
 
@@ -766,13 +796,15 @@ def run_side_by_side(tasks, *, workers: int = 1, order=None, chunk_hook: Optiona
 
 def execute(spec: RunSpec, out_dir: Optional[str] = None, *, replicas: Optional[int] = None,
             progress: bool = True, trace_every: int = 100, checkpoint_every: int = 0,
-            chunk_hook: Optional[Callable] = None, overwrite: bool = False) -> dict:
+            chunk_hook: Optional[Callable] = None, overwrite: bool = False, devices: Optional[int] = None) -> dict:
     """Run a scene file's protocols on ``replicas`` members and write the outputs to ``out_dir``
-    (refused if it holds another run, unless ``overwrite``)."""
+    (refused if it holds another run, unless ``overwrite``); the members are split over
+    ``devices`` local devices (None: all; see :func:`run_job`)."""
     scene = spec.scene
     batch = int(replicas or spec.replicas)
     if batch < 1:
         raise ValueError(f"--replicas: must be >= 1, got {batch}")
+    _check_devices(devices)
     check_protocols(scene, spec.protocols)
     recipe = dict(spec_to_dict(spec, replicas=batch), trace_every=int(trace_every))
     # claim the folder before the (possibly long) insertion: a bad folder fails at once
@@ -785,7 +817,7 @@ def execute(spec: RunSpec, out_dir: Optional[str] = None, *, replicas: Optional[
         ens = run_lib.make_ensemble(scene, starts, order_key=order_key, member_keys=member_keys)
         job = _Job(ens, spec.protocols, recipe=recipe, folder=folder, progress=progress,
                    trace_every=trace_every, checkpoint_every=checkpoint_every, chunk_hook=chunk_hook,
-                   init_seconds=init_time)
+                   init_seconds=init_time, devices=devices)
         return job.run()
 
 
@@ -830,7 +862,8 @@ def checkpoint_folder(run_dir) -> str:
 
 def resume(run_dir, spec: Optional[RunSpec] = None, *, replicas: Optional[int] = None,
            out_dir: Optional[str] = None, progress: bool = True, checkpoint_every: Optional[int] = None,
-           chunk_hook: Optional[Callable] = None, overwrite: bool = False, sampler: Optional[dict] = None) -> dict:
+           chunk_hook: Optional[Callable] = None, overwrite: bool = False, sampler: Optional[dict] = None,
+           devices: Optional[int] = None) -> dict:
     """Continue a run from its latest checkpoint (bit-identical to an uninterrupted run).
 
     Args:
@@ -846,10 +879,13 @@ def resume(run_dir, spec: Optional[RunSpec] = None, *, replicas: Optional[int] =
         sampler: trajectory-neutral sampler options to continue with (``neighbour_list``,
             ``neighbour_skin``; see :class:`~hsjax.settings.SamplerOptions`): the ensemble's
             neighbour structure is rebuilt for them from the restored positions.
+        devices: local devices to split the members over (None: all); any count continues the
+            run bit-identically, whatever count it was started with.
 
     Raises:
         CheckpointError: no checkpoint, a corrupt one, or one that belongs to another run.
     """
+    _check_devices(devices)
     if outputs.is_grouped_scan(run_dir):
         # a grouped scan's jobs are built by hsjax.studies (which builds on this module)
         raise ckpt_lib.CheckpointError(
@@ -857,11 +893,11 @@ def resume(run_dir, spec: Optional[RunSpec] = None, *, replicas: Optional[int] =
             "hsjax.studies.resume_size_scan (or hsjax run --resume), which resumes every job's folder")
     return resume_job_outcome(run_dir, spec, replicas=replicas, out_dir=out_dir, progress=progress,
                               checkpoint_every=checkpoint_every, chunk_hook=chunk_hook, overwrite=overwrite,
-                              sampler=sampler)[0]
+                              sampler=sampler, devices=devices)[0]
 
 
 def resume_job_outcome(run_dir, spec=None, *, replicas=None, out_dir=None, progress=True, checkpoint_every=None,
-                       chunk_hook=None, overwrite=False, parent=None, name=None, sampler=None):
+                       chunk_hook=None, overwrite=False, parent=None, name=None, sampler=None, devices=None):
     """:func:`resume` of one job's folder, returning ``(summary, job)``. With ``parent`` (a
     resumed study's folder) the job's folder is ``parent.child(name)``."""
     folder = checkpoint_folder(run_dir)
@@ -901,7 +937,7 @@ def resume_job_outcome(run_dir, spec=None, *, replicas=None, out_dir=None, progr
     every = meta.get("checkpoint_every", 0) if checkpoint_every is None else checkpoint_every
     job = _Job(ens, protocols, recipe=recipe, folder=out_folder, progress=progress,
                trace_every=int(meta.get("trace_every", recipe.get("trace_every", 100))),
-               checkpoint_every=every, chunk_hook=chunk_hook, checkpoint_dir=folder)
+               checkpoint_every=every, chunk_hook=chunk_hook, checkpoint_dir=folder, devices=devices)
     job.load(tree, meta)
     with outputs.aborting(out_folder):
         return job.run(), job
