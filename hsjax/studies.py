@@ -5,11 +5,15 @@
 runs in one call, in one of two layouts (``layout=``):
 
 * ``"padded"``: *one* ensemble of every member, each padded to the largest N (below);
-* ``"grouped"``: one ensemble per system, its replicas batched, no padding (a system holding more
-  than one worker's share of the moves is split into replica blocks, :func:`plan_jobs`); the jobs
-  run side by side in host threads through the job runner (:func:`hsjax.jobs.run_side_by_side`;
-  ``workers``, default one per CPU core), each on its own compiled program, and their outputs are
-  merged into one summary and one ``final.*`` set.
+* ``"grouped"``: one ensemble per system, its replicas batched, no padding; each on its own
+  compiled program, and their outputs are merged into one summary and one ``final.*`` set. How
+  the systems share the cores: with several local devices (the ``hsjax`` command makes one per
+  core, :func:`hsjax.use_cores`) and no ``workers``, the systems run one after the other, each
+  system's replicas split over the devices by the job runner (:mod:`hsjax.parallel`: R = 3 on 2
+  devices runs 2 + 2 slots, one a duplicate). With one device, or with ``workers`` given, the
+  jobs run side by side in host threads (:func:`hsjax.jobs.run_side_by_side`; default one thread
+  per CPU core, each job on one device), a system holding more than one worker's share of the
+  moves split into replica blocks (:func:`plan_jobs`). Both give the same bits.
 * ``"auto"`` (default): grouped on a CPU backend, padded on an accelerator.
 
 Why two: a CPU executes every slot of a padded sweep. With the thesis's sizes (65 % of the
@@ -389,8 +393,10 @@ def size_scan(systems=THESIS_SIZES, box=(3.0, 3.0, 5.0), *, replicas: int = 3, s
             ``chunk_hook(job)`` runs in the job's worker thread when grouped.
         positions: optional starts per system (see :func:`padded_ensemble`).
         layout: ``"auto"`` (default), ``"padded"`` or ``"grouped"``.
-        workers: grouped layout: jobs run at once in host threads (default the CPU count, at
-            most the number of jobs; 1 runs them in turn in the calling thread, unsplit).
+        workers: grouped layout: jobs run at once in host threads, each on one device (at most
+            the number of jobs; 1 runs them in turn in the calling thread, unsplit). Default: with
+            several local devices, the systems in turn, each split over the devices; with one,
+            one thread per CPU core.
         overwrite: remove another run's files from ``out_dir`` first (else such a folder is
             refused).
 
@@ -491,10 +497,16 @@ def _grouped_recipe(systems, settings, specs, plan):
 
 def _grouped_scan(systems, settings, specs, *, out_dir, progress, checkpoint_every, chunk_hook, positions,
                   workers, plan=None, resuming=False, overwrite=False):
+    import jax
+
     from . import outputs
 
+    devices = None  # each job split over every local device (one device: nothing to split)
     if workers is None:
-        workers = os.cpu_count() or 1
+        # several devices (one per core): the systems in turn, each sharded; else host threads
+        workers = 1 if jax.local_device_count() > 1 else (os.cpu_count() or 1)
+    else:
+        devices = 1  # threads: each job on one device, as many at once as workers
     if plan is None:
         plan = plan_jobs(systems, settings["replicas"], workers)
     recipe = _grouped_recipe(systems, settings, specs, plan)
@@ -507,11 +519,11 @@ def _grouped_scan(systems, settings, specs, *, out_dir, progress, checkpoint_eve
     with outputs.aborting(folder):
         return _run_grouped(systems, settings, specs, recipe, folder, progress=progress,
                             checkpoint_every=checkpoint_every, chunk_hook=chunk_hook, positions=positions,
-                            workers=workers, resuming=resuming)
+                            workers=workers, resuming=resuming, devices=devices)
 
 
 def _run_grouped(systems, settings, specs, recipe, folder, *, progress, checkpoint_every, chunk_hook,
-                 positions, workers, resuming):
+                 positions, workers, resuming, devices=None):
     from . import jobs as jobs_lib
 
     job_specs = recipe["study"]["jobs"]
@@ -544,13 +556,13 @@ def _run_grouped(systems, settings, specs, recipe, folder, *, progress, checkpoi
             if resuming and sub is not None and holds_checkpoints(sub):
                 return jobs_lib.resume_job_outcome(sub, progress=progress, chunk_hook=hook,
                                                    checkpoint_every=checkpoint_every, parent=folder,
-                                                   name=spec["folder"])
+                                                   name=spec["folder"], devices=devices)
             job_recipe = _recipe(ens.scene, settings["seed"], ens.size, specs, job_study,
                                  dict(method="random (per system)"))
             return jobs_lib.run_job_outcome(ens, specs, recipe=job_recipe, out_dir=None, progress=progress,
                                             trace_every=settings["trace_every"], checkpoint_every=checkpoint_every,
                                             chunk_hook=hook, init_seconds=init_seconds * n * ens.size / total,
-                                            parent=folder, name=spec["folder"])
+                                            parent=folder, name=spec["folder"], devices=devices)
 
     # the largest jobs first, so that the pool's last jobs are short ones
     order = sorted(range(len(job_specs)),
@@ -561,7 +573,8 @@ def _run_grouped(systems, settings, specs, recipe, folder, *, progress, checkpoi
     wall = time.perf_counter() - t0
     summaries = [o[0] for o in outcomes]
     runs = [o[1] for o in outcomes]
-    summary = _merge_summaries(systems, settings, recipe, summaries, wall, workers)
+    summary = _merge_summaries(systems, settings, recipe, summaries, wall, workers,
+                               max(jobs_lib.devices_used(r.ens) for r in runs))
     _add_system_estimates(summary, systems, job_specs, runs, summaries, specs)
     result = SizeScanResult(
         summary=summary, systems=systems, members=np.asarray(recipe["study"]["members"]),
@@ -604,7 +617,7 @@ def _merge_results(results, sizes):
     return merged
 
 
-def _merge_summaries(systems, settings, recipe, summaries, wall, workers) -> dict:
+def _merge_summaries(systems, settings, recipe, summaries, wall, workers, devices=1) -> dict:
     from . import __version__
     from .outputs import FORMAT_VERSION
 
@@ -624,7 +637,7 @@ def _merge_summaries(systems, settings, recipe, summaries, wall, workers) -> dic
     summary = dict(
         format_version=FORMAT_VERSION,
         hsjax_version=__version__,
-        study=dict(recipe["study"], workers=int(workers)),
+        study=dict(recipe["study"], workers=int(workers), devices=int(devices)),
         settings=settings,
         seed=settings["seed"],
         replicas=int(sum(sizes)),
@@ -639,7 +652,7 @@ def _merge_summaries(systems, settings, recipe, summaries, wall, workers) -> dic
         wall_time_s=wall,
         trial_moves=trials,
         trial_moves_per_second=trials / wall if wall > 0 else None,
-        machine=summaries[0]["machine"],
+        machine=dict(summaries[0]["machine"], devices=int(devices)),
         **per_member,
     )
     notes = [f"N = {systems[spec['system']][0]}: {_scan_members(s['bulk_packing_fraction_note'], spec['members'])}"

@@ -66,6 +66,51 @@ def test_threads_do_not_change_the_result(grouped):
     assert len(serial.jobs) == len(SYSTEMS) and len(result.jobs) == len(SYSTEMS) + 1  # the split changed nothing
 
 
+# The scan of the ``grouped`` fixture with two CPU devices and no workers (a subprocess: the
+# device count is fixed before JAX starts).
+TWO_DEVICES = """
+import json, os, sys
+import numpy as np
+import hsjax
+hsjax.use_cores(2)
+sys.path.insert(0, os.path.dirname(sys.argv[1]))
+from test_grouped_scan import SYSTEMS, _scan
+out = sys.argv[2]
+result = _scan(out_dir=out)
+np.savez(out + ".npz", **{f"system_{s}": result.final_positions(s) for s in range(len(SYSTEMS))})
+with open(out + ".json", "w") as f:
+    json.dump(dict(table=json.dumps(result.table), study=result.summary["study"],
+                   jobs=[[j.system, j.members.tolist()] for j in result.jobs]), f)
+"""
+
+
+def test_two_devices_run_the_systems_in_turn_bit_identically(grouped, tmp_path):
+    """With several devices and no ``workers``, the systems run one after the other, each one's
+    replicas split over the devices (no threads, no replica blocks): the threaded scan's bits."""
+    import subprocess
+    import sys
+
+    result, out = grouped
+    script = tmp_path / "two_devices.py"
+    script.write_text(TWO_DEVICES)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    for name in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES"):
+        env.pop(name, None)
+    done = subprocess.run([sys.executable, str(script), os.path.abspath(__file__), str(tmp_path / "scan")],
+                          env=env, cwd=root, capture_output=True, text=True, timeout=400)
+    assert done.returncode == 0, done.stderr[-4000:]
+    got = json.loads((tmp_path / "scan.json").read_text())
+    assert got["study"]["workers"] == 1 and got["study"]["devices"] == 2
+    assert got["jobs"] == [[s, [2 * s, 2 * s + 1]] for s in range(len(SYSTEMS))]  # one job per system
+    with np.load(tmp_path / "scan.npz") as positions:
+        for s in range(len(SYSTEMS)):
+            assert np.array_equal(positions[f"system_{s}"], result.final_positions(s))
+    assert got["table"] == json.dumps(result.table)
+    with np.load(tmp_path / "scan" / "final.npz") as a, np.load(out / "final.npz") as b:
+        assert np.array_equal(a["positions"], b["positions"]) and np.array_equal(a["active"], b["active"])
+
+
 def test_plan_jobs_balances_the_thesis_scan():
     plan = studies.plan_jobs(studies.THESIS_SIZES, 3, 2)
     assert plan == [(0, [0, 1, 2]), (1, [0, 1, 2]), (2, [0, 1, 2]), (3, [0, 1, 2]), (4, [0, 1]), (4, [2])]
