@@ -7,7 +7,8 @@ subprocesses started together (they share the machine's cores with the reference
 * the command line with its default device count (no ``--cores``, no ``HSJAX_CORES``), pouring
   three members, an odd count, so with two devices every chunk is padded with a duplicate;
 * a Python program that imports hsjax (which must leave JAX's settings alone), calls
-  ``hsjax.use_cores(2)`` and runs an anneal and a sample on three members.
+  ``hsjax.use_cores(2)`` and runs an anneal and a sample on three members;
+* ``hsjax run --resume`` of that pour, interrupted here on one device, continued on every core.
 """
 
 import json
@@ -22,7 +23,7 @@ import pytest
 
 import hsjax
 from hsjax import config, jobs, parallel, run
-from hsjax.cli import main
+from hsjax.cli import DEFAULT_TRACE_EVERY, main
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TIMEOUT_S = 400
@@ -100,13 +101,23 @@ def launched(tmp_path_factory):
     folder = tmp_path_factory.mktemp("cores")
     for name, text in (("pour.toml", POUR), ("anneal.toml", ANNEAL), ("program.py", PROGRAM)):
         (folder / name).write_text(text)
+    # the pour interrupted after 40 sweeps on this process's one device (its checkpoint is saved)
+    def stop(job):
+        if job.done >= 40:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        jobs.execute(config.load_scene_file(str(folder / "pour.toml")), str(folder / "resumed"), progress=False,
+                     trace_every=DEFAULT_TRACE_EVERY, checkpoint_every=20, chunk_hook=stop)
     pipes = dict(cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     command = subprocess.Popen([sys.executable, "-m", "hsjax.cli", "run", str(folder / "pour.toml"), "--out",
                                 str(folder / "cli"), "--json", "--no-progress"], env=_env(), **pipes)
     program = subprocess.Popen([sys.executable, str(folder / "program.py"), str(folder / "anneal.toml"),
                                 str(folder / "program")], env=_env(), **pipes)
-    yield dict(folder=folder, command=command, program=program)
-    for proc in (command, program):  # a failed test must not leave them running
+    resumed = subprocess.Popen([sys.executable, "-m", "hsjax.cli", "run", "--resume", str(folder / "resumed"),
+                                "--json", "--no-progress"], env=_env(), **pipes)
+    yield dict(folder=folder, command=command, program=program, resumed=resumed)
+    for proc in (command, program, resumed):  # a failed test must not leave them running
         if proc.poll() is None:
             proc.kill()
             proc.wait()
@@ -146,6 +157,15 @@ def test_command_uses_every_core_and_changes_no_bit(launched):
     assert len(set(reference["protocols"][0]["passes"])) > 1  # members stopped apart: frozen while padded
     assert summary["overlaps"] == [0, 0, 0]
     _same_run(folder / "cli", folder / "ref", ["final.npz", "trace.csv"])
+
+
+def test_run_interrupted_on_one_device_resumes_on_every_core(launched):
+    folder = launched["folder"]
+    if not (folder / "ref" / "final.npz").exists():  # this test run alone
+        assert main(["run", str(folder / "pour.toml"), "--out", str(folder / "ref"), "--no-progress"]) == 0
+    summary = json.loads(_wait(launched["resumed"]))
+    assert summary["machine"]["devices"] == len(parallel.member_devices(3, list(range(hsjax.usable_cores()))))
+    _same_run(folder / "resumed", folder / "ref", ["final.npz", "trace.csv"])
 
 
 def test_use_cores_from_python_and_sample_anneal_are_bit_identical(launched):
