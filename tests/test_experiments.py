@@ -23,6 +23,10 @@ run folder under ``<out>/runs``; the slow tests check that those exist and that 
 analyze`` reads the pour's. Marked ``slow`` (run with ``-m slow``; each compiles its own sampler
 programs; the anneal test took 277 s wall at a load average of ~17): the tiny pour + shake, the annealing study
 and the system-size study.
+
+The C yardstick of ``bench_vs_c.py`` (``experiments/yardstick/pour.c``) is built with the system C
+compiler; these tests fail, not skip, without one (CI has gcc). Its rule is pinned to hsjax's by
+replaying :func:`hsjax.metropolis.reference_sweep`'s random numbers through it (bit for bit).
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ import pytest
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 sys.path.insert(0, str(EXPERIMENTS))  # the experiment scripts are modules of that folder
 
+import bench_vs_c  # noqa: E402
 import make_report  # noqa: E402
 import thesis_anneal  # noqa: E402
 import thesis_common as tc  # noqa: E402
@@ -213,3 +218,101 @@ def test_size_study(tmp_path):
         assert row["overlapping_pairs"]["max"] == 0
         assert PHI_RANGE[0] - 0.05 <= row["bed_packing_fraction"]["mean"] <= PHI_RANGE[1]
         assert len(row["replicas"]) == 2
+
+
+# ----------------------------------------------------------------------------- the C yardstick
+def _c_pour():
+    try:
+        return bench_vs_c.build_c_pour()[0]
+    except bench_vs_c.NoCompiler as exc:  # fail loudly: the yardstick is part of the repository
+        pytest.fail(str(exc))
+
+
+def test_c_pour_settles_without_overlaps(tmp_path):
+    # The bench's reduced form, C only: 250 spheres on a 1.8 x 1.8 floor, 200 athermal passes.
+    payload = bench_vs_c.main(["--quick", "--codes", "c", "--passes", "200", "--n", "250", "--floor", "1.8",
+                               "--out", str(tmp_path)])
+    assert payload != 2, "no C compiler: bench_vs_c.py could not build the yardstick"
+    rows = [r for r in payload["rows"] if r["code"].startswith("C pour")]
+    assert len(rows) == 2  # run before and after the (here absent) hsjax runs
+    for row in rows:
+        assert row["overlaps"] == 0 and row["outside"] == 0 and row["min_gap"] >= 0.0
+        # athermal: no sphere ever moves up, and the falling gas (mean height 2.5) has settled a
+        # good part of the way in 200 passes (measured: 1.39)
+        assert row["max_rise"] <= 0.0
+        assert row["mean_height_final"] < row["mean_height_start"] - 0.5
+        assert row["trial_moves_per_s"] > 0 and row["accepted"] > 0
+    # same seed, same result
+    assert rows[0]["accepted"] == rows[1]["accepted"]
+    assert rows[0]["bulk_packing_fraction"] == rows[1]["bulk_packing_fraction"]
+    assert (tmp_path / "bench_vs_c_quick.csv").is_file() and (tmp_path / "bench_vs_c_quick.json").is_file()
+
+
+def test_c_pour_reports_a_missing_compiler(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("CC", "no-such-compiler-anywhere")
+    assert bench_vs_c.main(["--codes", "c", "--passes", "1", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no C compiler" in err[0]
+
+
+# Replays: a settled thesis bed (nearly every downhill trial is blocked by a neighbour, and many
+# pairs are within 1e-6 d of contact) athermal and at T* = 1 (uphill moves accepted too), and a
+# dilute box with a side wall in x and a ceiling whose cells start with room for one sphere (so
+# the cell list grows while spheres move).
+REPLAYS = {
+    "settled_athermal": dict(bed=True, temperature=0.0),
+    "settled_thermal": dict(bed=True, temperature=1.0),
+    "walls_ceiling_growing_cells": dict(bed=False, temperature=0.3, cell_capacity=1),
+}
+
+
+@pytest.mark.parametrize("name", sorted(REPLAYS))
+def test_c_pour_is_the_reference_sweep_bit_for_bit(name, tmp_path, x64):
+    from hsjax import initial
+    from hsjax import metropolis as mp
+    from hsjax.scene import Scene
+
+    case = REPLAYS[name]
+    if case["bed"]:
+        scene = Scene.create(1000, (3.0, 3.0, 5.0), 0.3, max_move=0.05, temperature=case["temperature"],
+                             dtype="float64")
+        start = np.load(SETTLED_BED)
+    else:
+        scene = Scene.create(20, (2.5, 2.5, 3.0), 0.5, max_move=0.25, temperature=case["temperature"],
+                             periodic=(False, True, False), ceiling=3.0, dtype="float64")
+        start = initial.random_insertion(scene, 1)
+    n, passes, delta = scene.num_spheres, 3, float(scene.max_move)
+    rng = np.random.default_rng(7)
+    orders = np.stack([rng.permutation(n) for _ in range(passes)])
+    displacements = delta * rng.uniform(-1.0, 1.0, (passes, n, 3))
+    log_u = np.log(rng.uniform(size=(passes, n)))
+    expected, accepted = start.copy(), []
+    for p in range(passes):
+        expected, count = mp.reference_sweep(scene, orders[p], displacements[p], log_u[p], expected)
+        accepted.append(count)
+    replay = tmp_path / "replay.bin"
+    bench_vs_c.write_replay(replay, orders, displacements, log_u)
+    final, info, _ = bench_vs_c.run_c_pour(_c_pour(), bench_vs_c.c_geometry(scene), start, passes, 0, str(tmp_path),
+                                           replay=replay, cell_capacity=case.get("cell_capacity"))
+    assert info["accepted_per_pass"] == accepted
+    assert np.array_equal(final, expected)  # float64, bit for bit
+    assert sum(accepted) > 0  # real moves were compared
+    if name == "settled_athermal":
+        # the overlap test did the work: of ~1500 downhill trials almost none passed
+        downhill = int(np.sum(displacements[..., 2] <= 0))
+        assert sum(accepted) < 0.05 * downhill
+
+
+@pytest.mark.slow
+def test_bench_vs_c_reduced_form(tmp_path):
+    # The whole bench in miniature: C, the CLI and the warmed-up library, B = 1 and 2, two chunks.
+    payload = bench_vs_c.main(["--quick", "--passes", "1000", "--n", "250", "--floor", "1.8", "--replicas", "1,2",
+                               "--out", str(tmp_path)])
+    rows = {(r["code"].split(" (")[0], r["replicas"]): r for r in payload["rows"]}
+    for key in (("hsjax CLI", 1), ("hsjax CLI", 2), ("hsjax library", 1), ("hsjax library", 2)):
+        row = rows[key]
+        assert row["overlaps"] == 0 and row["outside"] == 0
+        assert row["trial_moves_per_s"] > 0 and row["ratio_to_c"] > 0
+    assert rows[("hsjax library", 1)]["timed_traces"] == 0  # the warm-up compiled; the run did not
+    # same seed, same result: the CLI and the library pour the same beds
+    assert rows[("hsjax CLI", 2)]["bulk_packing_fraction"] == rows[("hsjax library", 2)]["bulk_packing_fraction"]
