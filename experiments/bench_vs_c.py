@@ -18,24 +18,32 @@ runs
   subprocess (the scene file starts from the same positions, ``[init] method = "file"``, and
   pours exactly that many passes, ``criterion = "passes"``; ``hsjax pour`` has no start-file
   option), float32 (the default), for each B of ``--replicas`` (every member starts from the same
-  positions with its own random numbers). Its timings come from the run folder's
-  ``summary.json``: ``cost.protocols[0]`` books the seconds of every jitted chunk, the first
-  chunk (which compiles) apart. The *run-phase rate* (compile excluded) is the trial moves of the
-  other chunks over their seconds; ``compile`` is the first chunk's seconds less one steady
-  chunk's; ``end-to-end`` is the subprocess's wall time (Python and JAX start-up, insertion check,
-  compile, pour, outputs);
+  positions with its own random numbers). The subprocess calls ``hsjax.cli.main`` as the console
+  script does and then prints ``hsjax.run.TRACE_COUNTER``: how often the chunk body was traced
+  (compiled). Its timings come from the run folder's ``summary.json``: ``cost.protocols[0]``
+  books the seconds of every jitted chunk, the first chunk (which compiles) apart. The *run-phase
+  rate* is the trial moves of the other chunks over their seconds; it still holds any later
+  recompilation (a trace count above 1: the bed outgrew the neighbour capacity allocated for the
+  start, and the driver regrew it). ``compile`` is the first chunk's seconds less one steady
+  chunk's; ``end-to-end`` is the subprocess's wall time (Python and JAX start-up, compile, pour,
+  outputs);
 * ``library``: the same pour in this process through the library's job runner
   (``hsjax.jobs.execute``, no output folder) after a warm-up run of one chunk with the same
-  shapes, so that no timed chunk compiles; ``hsjax.run.TRACE_COUNTER`` counts the traces of the
-  chunk body in the warm-up and in the timed run (a retrace in the timed run would be a
-  recompilation).
+  shapes. A chunk hook records every chunk's seconds and whether it traced; the rate is over the
+  chunks that did not, and ``compile`` estimates the recompilations of the others (see
+  :func:`chunks_timing`). ``chunk traces`` is "warm-up + timed run".
 
 Every final bed is rechecked in float64 (``hsjax.initial.check_configuration`` with d = 0.3
 exactly: overlapping pairs and centres outside the walls), and its bulk packing fraction is
 measured by ``hsjax.analysis.bulk_packing_fraction`` over one common height region for all beds
 (the intersection of every bed's bulk region, 3 d above the floor to 2 d below its top). The
-table's ratios are run-phase rates over the C rate of the same invocation (the mean of its two C
-runs). HOOMD-blue's row was measured separately (see ``HOOMD``), not by this script.
+table's ratios compare one window of the pour, the passes after the first chunk (501 to the end;
+the C pour times that window apart with ``--split 500``): every code's rate there over the mean
+C rate of the same invocation (its two C runs). That window leaves the CLI's compilation out and
+treats every code alike; the falling gas of the first 500 passes, where hsjax rebuilds its
+neighbour lists nearly every sweep, is in the whole-pour rates (C and the warmed-up library).
+HOOMD-blue's row was measured separately (see ``HOOMD``), not by this script; it has a whole-pour
+figure, and its ratio is over the C pour's whole-pour rate.
 
     python3 experiments/bench_vs_c.py                 # 20 000 passes, B = 1 and 16 (several minutes)
     python3 experiments/bench_vs_c.py --quick         # 2 000 passes
@@ -72,8 +80,8 @@ CODES = ("c", "cli", "library")
 POUR_CHUNK = 500  # sweeps per jitted chunk of a pour with criterion "passes" (hsjax.protocols)
 # HOOMD-blue 4.8.2 HPMC, one thread, ball moves of radius 0.05, nselect = 1, on the thesis pour,
 # measured separately on this kind of machine (2-core x86-64 VM): not run by this script.
-HOOMD = dict(code="HOOMD-blue 4.8.2 (measured separately)", replicas=1, loop_wall_s=11.5,
-             trial_moves_per_s=1.74e6, settled_trial_moves_per_s=1.49e6, bulk_packing_fraction=0.559,
+HOOMD = dict(code="HOOMD-blue 4.8.2 (measured separately)", replicas=1, passes=20000, loop_wall_s=11.5,
+             whole_pour_trial_moves_per_s=1.74e6, settled_trial_moves_per_s=1.49e6, bulk_packing_fraction=0.559,
              overlaps=0)
 
 
@@ -160,8 +168,9 @@ def write_replay(path, orders, displacements, log_u):
 
 
 def run_c_pour(binary, geometry: dict, start, passes: int, seed: int, workdir, *, replay=None,
-               cell_capacity=None):
-    """Run the C pour from ``start`` (N, 3) for ``passes`` passes.
+               cell_capacity=None, split=None):
+    """Run the C pour from ``start`` (N, 3) for ``passes`` passes (``split``: also time passes
+    ``[0, split)`` and ``[split, passes)`` apart).
 
     Returns:
         ``(final positions (N, 3) float64, its JSON line as a dict, end-to-end seconds)``.
@@ -182,6 +191,8 @@ def run_c_pour(binary, geometry: dict, start, passes: int, seed: int, workdir, *
         command += ["--replay", os.fspath(replay)]
     if cell_capacity is not None:
         command += ["--cell-capacity", str(int(cell_capacity))]
+    if split is not None:
+        command += ["--split", str(int(split))]
     t0 = time.perf_counter()
     done = subprocess.run(command, capture_output=True, text=True)
     seconds = time.perf_counter() - t0
@@ -222,6 +233,8 @@ def chunk_timing(summary) -> dict:
     steady_sweeps = entry["sweeps"] - entry["first_sweeps"]
     out = dict(loop_wall_s=entry["seconds"], first_chunk_s=entry["first_seconds"], chunks=entry["chunks"],
                sweeps=entry["sweeps"], trial_moves=int(summary["trial_moves"]))
+    # the whole pour's rate needs the first chunk without its compilation: not separable here
+    out["whole_pour_trial_moves_per_s"] = None
     if steady_sweeps > 0 and steady_s > 0:
         per_sweep = steady_s / steady_sweeps
         out["trial_moves_per_s"] = steady_sweeps * batch * n / steady_s
@@ -232,34 +245,47 @@ def chunk_timing(summary) -> dict:
     return out
 
 
+# The console script ``hsjax`` is ``sys.exit(hsjax.cli.main())``; this is the same call, which then
+# also reports how often the chunk body was traced (``hsjax.run.TRACE_COUNTER``) on stderr.
+CLI_ENTRY = ("import sys\nfrom hsjax import cli, run\nstatus = cli.main(sys.argv[1:])\n"
+             "print('chunk traces:', run.TRACE_COUNTER['chunk'], file=sys.stderr)\nsys.exit(status)")
+
+
 def run_cli(scene_path, out_dir, replicas):
     """``hsjax run SCENE --out DIR --replicas B`` in a subprocess, with this checkout's hsjax.
 
     Returns:
-        ``(summary dict, final positions (B, N, 3), end-to-end seconds)``.
+        ``(summary dict, final positions (B, N, 3), end-to-end seconds, chunk traces)``.
     """
     env = dict(os.environ)
     env["PYTHONPATH"] = REPO + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    command = [sys.executable, "-m", "hsjax.cli", "run", scene_path, "--out", out_dir,
+    command = [sys.executable, "-c", CLI_ENTRY, "run", scene_path, "--out", out_dir,
                "--replicas", str(int(replicas)), "--no-progress", "--json"]
     t0 = time.perf_counter()
     done = subprocess.run(command, capture_output=True, text=True, env=env, cwd=REPO)
     seconds = time.perf_counter() - t0
     if done.returncode != 0:
         raise RuntimeError(f"hsjax run failed (status {done.returncode}):\n{done.stderr[-4000:]}")
+    traces = [int(line.split(":")[1]) for line in done.stderr.splitlines() if line.startswith("chunk traces:")]
     with open(os.path.join(out_dir, "summary.json")) as handle:
         summary = json.load(handle)
     with np.load(os.path.join(out_dir, "final.npz")) as final:
         positions = np.asarray(final["positions"], np.float64)
-    return summary, positions, seconds
+    return summary, positions, seconds, (traces[-1] if traces else None)
 
 
 def run_library(scene_path, warm_path, replicas):
     """The same pour through ``hsjax.jobs.execute`` in this process, after a one-chunk warm-up.
 
+    A chunk may still compile in the timed run: when the bed compacts past the neighbour capacity
+    allocated for the start, the run driver grows the capacity and the chunk body is traced anew
+    for it. Each chunk's seconds (as the job books them) and whether it traced are recorded, so
+    that the rate leaves such chunks out.
+
     Returns:
-        ``(summary dict, final positions (B, N, 3), end-to-end seconds of the timed run,
-        warm-up seconds, traces of the chunk body in the warm-up, in the timed run)``.
+        ``(summary, final positions (B, N, 3), end-to-end seconds of the timed run, warm-up
+        seconds, traces in the warm-up, per-chunk records)``; a record is ``dict(seconds,
+        sweeps, traces)``.
     """
     from hsjax import config, jobs
     from hsjax import run as run_lib
@@ -271,15 +297,49 @@ def run_library(scene_path, warm_path, replicas):
     jobs.execute(warm, None, replicas=replicas, progress=False)
     warm_s = time.perf_counter() - t0
     warm_traces = run_lib.TRACE_COUNTER["chunk"] - before
-    before = run_lib.TRACE_COUNTER["chunk"]
+    marks = [dict(seconds=0.0, sweeps=0, traces=run_lib.TRACE_COUNTER["chunk"])]
     captured = {}
+
+    def hook(job):
+        captured["ens"] = job.ens
+        marks.append(dict(seconds=job.timings[job.index]["seconds"], sweeps=job.timings[job.index]["sweeps"],
+                          traces=run_lib.TRACE_COUNTER["chunk"]))
+
     t0 = time.perf_counter()
-    summary = jobs.execute(timed, None, replicas=replicas, progress=False,
-                           chunk_hook=lambda job: captured.update(ens=job.ens))
+    summary = jobs.execute(timed, None, replicas=replicas, progress=False, chunk_hook=hook)
     seconds = time.perf_counter() - t0
-    traces = run_lib.TRACE_COUNTER["chunk"] - before
+    chunks = [dict(seconds=b["seconds"] - a["seconds"], sweeps=b["sweeps"] - a["sweeps"],
+                   traces=b["traces"] - a["traces"]) for a, b in zip(marks, marks[1:])]
     positions = np.asarray(captured["ens"].state.positions, np.float64)
-    return summary, positions, seconds, warm_s, warm_traces, traces
+    return summary, positions, seconds, warm_s, warm_traces, chunks
+
+
+def chunks_timing(chunks, batch, n) -> dict:
+    """Rates over the chunks that did not trace; the traced chunks' extra seconds as recompilation.
+
+    ``trial_moves_per_s`` is over the chunks after the first (the window the CLI rows measure),
+    ``whole_pour_trial_moves_per_s`` over all. A traced chunk ran twice (the run that overflowed,
+    then the rerun with the grown capacity) and compiled once in between: its compile estimate
+    is its seconds less those of its two neighbouring chunks.
+    """
+    def rate(selected):
+        seconds = sum(c["seconds"] for c in selected)
+        return sum(c["sweeps"] for c in selected) * batch * n / seconds if seconds > 0 else None
+
+    clean = [k for k, c in enumerate(chunks) if c["traces"] == 0]
+    out = dict(loop_wall_s=sum(c["seconds"] for c in chunks), chunks=len(chunks),
+               sweeps=sum(c["sweeps"] for c in chunks), trial_moves=sum(c["sweeps"] for c in chunks) * batch * n,
+               trial_moves_per_s=rate([chunks[k] for k in clean if k > 0]),
+               whole_pour_trial_moves_per_s=rate([chunks[k] for k in clean]))
+    compile_s = 0.0
+    for k, c in enumerate(chunks):
+        if c["traces"]:
+            near = [chunks[j]["seconds"] for j in (k - 1, k + 1) if 0 <= j < len(chunks) and not chunks[j]["traces"]]
+            steady = float(np.mean(near)) if near else 0.0
+            compile_s += max(0.0, c["seconds"] - 2.0 * steady)
+    out["compile_s"] = compile_s
+    out["retraced_chunks"] = len(chunks) - len(clean)
+    return out
 
 
 # ----------------------------------------------------------------------------- checks
@@ -318,10 +378,12 @@ def bulk_fraction(bed, region, args):
 
 
 # ----------------------------------------------------------------------------- the table
-COLUMNS = ("code", "replicas", "passes", "loop_wall_s", "trial_moves_per_s", "ratio_to_c", "compile_s",
-           "end_to_end_s", "bulk_packing_fraction", "overlaps", "outside", "chunk_traces")
-HEADERS = ("code", "B", "passes", "loop wall [s]", "trial moves/s", "ratio to C", "compile [s]",
-           "end-to-end [s]", "bulk phi", "overlaps", "outside", "chunk traces")
+COLUMNS = ("code", "replicas", "passes", "loop_wall_s", "trial_moves_per_s", "ratio_to_c",
+           "whole_pour_trial_moves_per_s", "compile_s", "end_to_end_s", "bulk_packing_fraction", "overlaps",
+           "outside", "chunk_traces")
+HEADERS = ("code", "B", "passes", "loop wall [s]", "trial moves/s (after pass 500)", "ratio to C",
+           "trial moves/s (whole pour)", "compile [s]", "end-to-end [s]", "bulk phi", "overlaps", "outside",
+           "chunk traces")
 
 
 def _cell(value, key):
@@ -329,7 +391,7 @@ def _cell(value, key):
         return "-"
     if isinstance(value, str):
         return value
-    if key == "trial_moves_per_s":
+    if key.endswith("trial_moves_per_s"):
         return f"{value:.3g}"
     if key == "ratio_to_c":
         return f"{value:.3f}"
@@ -409,7 +471,8 @@ def main(argv=None):
         write_scene_file(warm_path, args, start_path, min(passes, 500))
 
         def c_run(label):
-            final, info, seconds = run_c_pour(binary, geometry, start, passes, args.seed, work)
+            final, info, seconds = run_c_pour(binary, geometry, start, passes, args.seed, work,
+                                              split=POUR_CHUNK if passes > POUR_CHUNK else None)
             c_runs.append(dict(label=label, final=final, info=info, end_to_end_s=seconds))
             print(f"  C pour ({label}): {info['wall_s']:.3f} s, {info['trial_moves_per_s']:.3g} trial moves/s, "
                   f"{info['accepted']} accepted", flush=True)
@@ -418,38 +481,42 @@ def main(argv=None):
             c_run("before")
         hsjax_rows = []
         for batch in batches if "cli" in codes else []:
-            summary, positions, seconds = run_cli(scene_path, os.path.join(work, f"cli_B{batch}"), batch)
+            summary, positions, seconds, traces = run_cli(scene_path, os.path.join(work, f"cli_B{batch}"), batch)
             timing = chunk_timing(summary)
             hsjax_rows.append(dict(code="hsjax CLI (hsjax run)", replicas=batch, passes=passes, end_to_end_s=seconds,
-                                   chunk_traces="n/a (CLI)", library_overlaps=summary["overlaps"], **timing))
+                                   chunk_traces=traces, library_overlaps=summary["overlaps"], **timing))
             beds[len(hsjax_rows) - 1] = positions
             print(f"  hsjax CLI B = {batch}: run phase {timing['trial_moves_per_s'] or float('nan'):.3g} trial moves/s, "
-                  f"loop {timing['loop_wall_s']:.1f} s, end-to-end {seconds:.1f} s", flush=True)
+                  f"loop {timing['loop_wall_s']:.1f} s, end-to-end {seconds:.1f} s, chunk traces {traces}", flush=True)
         for batch in batches if "library" in codes else []:
-            summary, positions, seconds, warm_s, warm_traces, traces = run_library(scene_path, warm_path, batch)
-            timing = chunk_timing(summary)
-            timing["compile_s"] = None  # the warm-up compiled; no timed chunk does
-            # after the warm-up no chunk compiles: every chunk counts for the rate
-            timing["trial_moves_per_s"] = timing["trial_moves"] / timing["loop_wall_s"]
+            summary, positions, seconds, warm_s, warm_traces, chunks = run_library(scene_path, warm_path, batch)
+            timing = chunks_timing(chunks, batch, args.n)
+            traces = sum(c["traces"] for c in chunks)
             hsjax_rows.append(dict(code="hsjax library (jobs.execute, warmed up)", replicas=batch, passes=passes,
                                    end_to_end_s=seconds, warm_up_s=warm_s, chunk_traces=f"{warm_traces} + {traces}",
-                                   warm_up_traces=warm_traces, timed_traces=traces,
+                                   warm_up_traces=warm_traces, timed_traces=traces, chunk_seconds=chunks,
                                    library_overlaps=summary["overlaps"], **timing))
             beds[len(hsjax_rows) - 1] = positions
             print(f"  hsjax library B = {batch}: {timing['trial_moves_per_s']:.3g} trial moves/s, loop "
-                  f"{timing['loop_wall_s']:.1f} s; chunk traces: warm-up {warm_traces}, timed run {traces}", flush=True)
+                  f"{timing['loop_wall_s']:.1f} s; chunk traces: warm-up {warm_traces}, timed run {traces} "
+                  f"(recompile {timing['compile_s']:.1f} s, left out of the rate)", flush=True)
         if "c" in codes:
             c_run("after")
     load_end = os.getloadavg()
 
     all_beds = [r["final"] for r in c_runs] + [b for k in sorted(beds) for b in beds[k]]
     region = common_region(all_beds, args)
-    c_rate = float(np.mean([r["info"]["trial_moves_per_s"] for r in c_runs])) if c_runs else None
+    def c_window_rate(info):  # the window the hsjax rows measure: after the first chunk
+        return info["split_trial_moves_per_s"][1] if "split" in info else info["trial_moves_per_s"]
+
+    c_rate = float(np.mean([c_window_rate(r["info"]) for r in c_runs])) if c_runs else None
+    c_whole = float(np.mean([r["info"]["trial_moves_per_s"] for r in c_runs])) if c_runs else None
     for r in c_runs:
         check = recheck(r["final"], args)
         rows.append(dict(code=f"C pour ({r['label']})", replicas=1, passes=passes, loop_wall_s=r["info"]["wall_s"],
-                         trial_moves_per_s=r["info"]["trial_moves_per_s"],
-                         ratio_to_c=r["info"]["trial_moves_per_s"] / c_rate, compile_s=build_s,
+                         trial_moves_per_s=c_window_rate(r["info"]),
+                         whole_pour_trial_moves_per_s=r["info"]["trial_moves_per_s"],
+                         ratio_to_c=c_window_rate(r["info"]) / c_rate, compile_s=build_s,
                          end_to_end_s=r["end_to_end_s"], bulk_packing_fraction=bulk_fraction(r["final"], region, args),
                          overlaps=check["overlaps"], outside=check["outside"], min_gap=check["min_gap"],
                          accepted=r["info"]["accepted"], chunk_traces="-",
@@ -467,8 +534,9 @@ def main(argv=None):
                    ratio_to_c=rate / c_rate if (rate and c_rate) else None,
                    mean_height_final=float(np.mean(beds[k][:, :, 2])))
         rows.append(row)
-    hoomd = dict(HOOMD, passes=20000, chunk_traces="-",
-                 ratio_to_c=HOOMD["trial_moves_per_s"] / c_rate if c_rate else None)
+    # HOOMD-blue has a whole-pour figure only: its ratio is over the C pour's whole-pour rate
+    hoomd = dict(HOOMD, chunk_traces="-", ratio_to_c=(f"{HOOMD['whole_pour_trial_moves_per_s'] / c_whole:.3f} "
+                                                      "(whole pour)") if c_whole else None)
     rows.append(hoomd)
 
     print()
@@ -477,8 +545,8 @@ def main(argv=None):
           + (f"z = {region[0]:.4f} .. {region[1]:.4f} ({', '.join(region[2])})" if region[0] is not None
              else f"empty ({', '.join(region[2])} regions do not overlap)"))
     print(f"load average at the end: {', '.join(f'{v:.2f}' for v in load_end)}")
-    print("ratios: run-phase trial moves/s over the mean C rate of this invocation; the HOOMD-blue row "
-          "was measured separately")
+    print("ratios: trial moves/s after pass 500 (compile excluded) over the mean C rate of this invocation "
+          "in the same window; the HOOMD-blue row was measured separately")
 
     os.makedirs(args.out, exist_ok=True)
     stem = os.path.join(args.out, "bench_vs_c_quick" if args.quick else "bench_vs_c")
@@ -493,7 +561,7 @@ def main(argv=None):
                      load_average_start=list(load_start), load_average_end=list(load_end)),
         c_binary=os.path.basename(binary), c_flags=list(C_FLAGS), c_build_s=build_s, passes=passes, n=args.n,
         seed=args.seed, bulk_region=dict(z_lo=region[0], z_hi=region[1], kinds=region[2]),
-        c_trial_moves_per_s_mean=c_rate, rows=rows)
+        c_trial_moves_per_s_mean=c_rate, c_whole_pour_trial_moves_per_s_mean=c_whole, rows=rows)
     with open(stem + ".json", "w") as handle:
         json.dump(payload, handle, indent=1, default=float)
     print(f"wrote {stem}.csv and {stem}.json")

@@ -313,6 +313,11 @@ def test_bench_vs_c_reduced_form(tmp_path):
         row = rows[key]
         assert row["overlaps"] == 0 and row["outside"] == 0
         assert row["trial_moves_per_s"] > 0 and row["ratio_to_c"] > 0
-    assert rows[("hsjax library", 1)]["timed_traces"] == 0  # the warm-up compiled; the run did not
+    for batch in (1, 2):
+        library = rows[("hsjax library", batch)]
+        assert library["warm_up_traces"] >= 1 and rows[("hsjax CLI", batch)]["chunk_traces"] >= 1
+        # the rate leaves out exactly the chunks that compiled, and every chunk is accounted for
+        assert library["retraced_chunks"] == sum(1 for c in library["chunk_seconds"] if c["traces"])
+        assert sum(c["sweeps"] for c in library["chunk_seconds"]) == 1000
     # same seed, same result: the CLI and the library pour the same beds
     assert rows[("hsjax CLI", 2)]["bulk_packing_fraction"] == rows[("hsjax library", 2)]["bulk_packing_fraction"]

@@ -32,13 +32,15 @@
  * Usage (every length in the same unit):
  *   pour --in START --out FINAL --n N --diameter D --box LX LY H --max-move DELTA
  *        --passes P --seed S [--temperature T] [--walls-x] [--walls-y] [--ceiling Z]
- *        [--replay FILE] [--cell-capacity K]
+ *        [--replay FILE] [--cell-capacity K] [--split K]
  * START and FINAL are raw little-endian float64 arrays of shape (N, 3), C order, z vertical.
  * A replay FILE holds, for each of the P passes: N int64 visiting order, N x 3 float64
  * displacements (already times delta; the t-th row moves the t-th visited sphere), N float64
  * log(u) (read and ignored when T* = 0).
  * Prints one JSON line: wall_s (clock_gettime around the pass loop only), trial_moves,
- * trial_moves_per_s, accepted (and accepted_per_pass with --replay).
+ * trial_moves_per_s, accepted (and accepted_per_pass with --replay); with --split K also
+ * split_wall_s and split_trial_moves_per_s, the wall time and rate of passes [0, K) and [K, P)
+ * (to compare a window of the pour with another code's).
  * Exit status: 0 done, 2 bad input (one line on stderr naming the parameter), 1 I/O failure.
  */
 #define _POSIX_C_SOURCE 199309L
@@ -370,15 +372,15 @@ int main(int argc, char **argv) {
     /* At most 11 centres at least d apart fit in a cell of side d to 2 d (the densest packing of
      * the spheres' bounding cube), so 16 slots per cell rarely grow; --cell-capacity 1 forces
      * the growth path (tests). */
-    long long n = -1, passes = -1, seed = 0, capacity = 16, pass, accepted = 0, *accepted_per_pass = NULL;
+    long long n = -1, passes = -1, seed = 0, capacity = 16, split = -1, pass, accepted = 0, *accepted_per_pass = NULL;
     double *pos, *disp = NULL, *log_u = NULL;
     int64_t *order64 = NULL;
     int *order, i, a, walls[2] = {0, 0}, have[4] = {0, 0, 0, 0};
     char message[256];
     FILE *f, *replay = NULL;
     rng_t rng;
-    struct timespec t0, t1;
-    double wall;
+    struct timespec t0, t1, ts;
+    double wall, wall_split = 0.0;
 
     memset(&s, 0, sizeof s);
     memset(&cells, 0, sizeof cells);
@@ -400,6 +402,7 @@ int main(int argc, char **argv) {
         else if (!strcmp(flag, "--temperature")) s.temperature = parse_number(flag, VALUE());
         else if (!strcmp(flag, "--ceiling")) s.ceiling = parse_number(flag, VALUE()), s.has_ceiling = 1;
         else if (!strcmp(flag, "--cell-capacity")) capacity = parse_integer(flag, VALUE(), 1);
+        else if (!strcmp(flag, "--split")) split = parse_integer(flag, VALUE(), 0);
         else if (!strcmp(flag, "--walls-x")) walls[0] = 1;
         else if (!strcmp(flag, "--walls-y")) walls[1] = 1;
         else {
@@ -413,6 +416,7 @@ int main(int argc, char **argv) {
         fail("--n, --diameter, --box, --max-move and --passes: all are required");
     if (n > 0x7fffffffLL) fail("--n: must be <= 2^31 - 1");
     if (capacity > 0x10000LL) fail("--cell-capacity: must be <= 65536");
+    if (split > passes) fail("--split: must be <= --passes");
     if (!(s.d > 0.0)) fail("--diameter: must be > 0");
     if (!(s.delta > 0.0 && s.delta <= 0.5 * s.d)) fail("--max-move: must be in (0, diameter / 2]");
     if (!(s.temperature >= 0.0)) fail("--temperature: must be >= 0");
@@ -471,8 +475,10 @@ int main(int argc, char **argv) {
     }
 
     clock_gettime(CLOCK_MONOTONIC, &t0);
+    ts = t0;
     for (pass = 0; pass < passes; pass++) {
         long long before = accepted;
+        if (pass == split) clock_gettime(CLOCK_MONOTONIC, &ts);
         if (replay) {
             read_exact(replay, order64, sizeof(int64_t), (size_t)s.n, "--replay");
             read_exact(replay, disp, sizeof(double), (size_t)s.n * 3, "--replay");
@@ -500,7 +506,9 @@ int main(int argc, char **argv) {
         }
     }
     clock_gettime(CLOCK_MONOTONIC, &t1);
+    if (split == passes) ts = t1;
     wall = (double)(t1.tv_sec - t0.tv_sec) + 1e-9 * (double)(t1.tv_nsec - t0.tv_nsec);
+    wall_split = (double)(ts.tv_sec - t0.tv_sec) + 1e-9 * (double)(ts.tv_nsec - t0.tv_nsec);
 
     f = fopen(out_path, "wb");
     if (!f || fwrite(pos, sizeof(double), (size_t)s.n * 3, f) != (size_t)s.n * 3 || fclose(f) != 0) {
@@ -511,6 +519,12 @@ int main(int argc, char **argv) {
            "\"passes\": %lld, \"n\": %d, \"cells\": [%d, %d, %d]",
            wall, (long long)s.n * passes, wall > 0 ? (double)s.n * (double)passes / wall : 0.0, accepted, passes,
            s.n, cells.count[0], cells.count[1], cells.count[2]);
+    if (split >= 0) {
+        double first = wall_split, second = wall - wall_split;
+        printf(", \"split\": %lld, \"split_wall_s\": [%.9g, %.9g], \"split_trial_moves_per_s\": [%.9g, %.9g]", split,
+               first, second, first > 0 ? (double)s.n * (double)split / first : 0.0,
+               second > 0 ? (double)s.n * (double)(passes - split) / second : 0.0);
+    }
     if (replay) {
         printf(", \"accepted_per_pass\": [");
         for (pass = 0; pass < passes; pass++) printf("%s%lld", pass ? ", " : "", accepted_per_pass[pass]);
