@@ -26,7 +26,7 @@ and the system-size study.
 
 The C yardstick of ``bench_vs_c.py`` (``experiments/yardstick/pour.c``) is built with the system C
 compiler; these tests fail, not skip, without one (CI has gcc). Its rule is pinned to hsjax's by
-replaying :func:`hsjax.metropolis.reference_sweep`'s random numbers through it (bit for bit).
+replaying the reference sweep's random numbers (``tests/reference_sweep.py``) through it (bit for bit).
 """
 
 from __future__ import annotations
@@ -268,8 +268,9 @@ REPLAYS = {
 
 @pytest.mark.parametrize("name", sorted(REPLAYS))
 def test_c_pour_is_the_reference_sweep_bit_for_bit(name, tmp_path, x64):
+    from reference_sweep import reference_sweep
+
     from hsjax import initial
-    from hsjax import metropolis as mp
     from hsjax.scene import Scene
 
     case = REPLAYS[name]
@@ -288,7 +289,7 @@ def test_c_pour_is_the_reference_sweep_bit_for_bit(name, tmp_path, x64):
     log_u = np.log(rng.uniform(size=(passes, n)))
     expected, accepted = start.copy(), []
     for p in range(passes):
-        expected, count = mp.reference_sweep(scene, orders[p], displacements[p], log_u[p], expected)
+        expected, count = reference_sweep(scene, orders[p], displacements[p], log_u[p], expected)
         accepted.append(count)
     replay = tmp_path / "replay.bin"
     bench_vs_c.write_replay(replay, orders, displacements, log_u)
