@@ -69,6 +69,7 @@ __all__ = [
     "init",
     "ensemble_init",
     "sweep_randomness",
+    "ensemble_randomness",
     "sequential_sweep",
     "checkerboard_sweep",
     "ensemble_sweep",
@@ -181,6 +182,19 @@ def trial_draws(scene, member_key, sweep, max_move):
 def sweep_randomness(scene, order_key, member_key, sweep, max_move):
     """Random numbers of one sequential sweep of one member: ``(order, displacement, log_u)``."""
     return (visiting_order(scene, order_key, sweep),) + trial_draws(scene, member_key, sweep, max_move)
+
+
+def ensemble_randomness(scene, order_key, member_keys, sweep, max_move):
+    """Random numbers of one sequential sweep of B members sharing a visiting order:
+    ``(order (N,), displacement (B, N, 3) [length], log_u (B, N))``.
+
+    A pure function of ``(keys, sweep, max_move (B,))``: ``jax.vmap`` over sweeps draws several
+    sweeps' numbers at once (bit for bit the same), which :mod:`hsjax.run` does for small systems,
+    whose sweeps are otherwise dominated by the per-sweep cost of drawing them.
+    """
+    order = visiting_order(scene, order_key, sweep)
+    displacement, log_u = jax.vmap(lambda k, m: trial_draws(scene, k, sweep, m))(member_keys, max_move)
+    return order, displacement, log_u
 
 
 def _wall_bounds(scene, radius, dtype):
@@ -391,7 +405,7 @@ def _finish(state, new_positions, sweep_increment=1):
 
 
 def sequential_sweep(scene, order_key, member_keys, state: PackingState, params: SweepParams,
-                     diameters, weights, rebuilt=None):
+                     diameters, weights, rebuilt=None, randomness=None):
     """One sequential sweep of B members sharing a visiting order (batched state, leading B).
 
     The neighbour list must be valid for this sweep (see :func:`maybe_rebuild`).
@@ -401,11 +415,13 @@ def sequential_sweep(scene, order_key, member_keys, state: PackingState, params:
         state: batched :class:`PackingState`; params: :class:`SweepParams` with (B,) leaves.
         diameters, weights: (B, N) from :func:`member_arrays`.
         rebuilt: optional (B,) bool to report in the info.
+        randomness: optional ``ensemble_randomness(scene, order_key, member_keys, state.sweep[0],
+            params.max_move)``, drawn ahead by the caller (default: drawn here).
     """
     state = _apply_lift(scene, state, params)
-    sweep = state.sweep[0]
-    order = visiting_order(scene, order_key, sweep)
-    displacement, log_u = jax.vmap(lambda k, m: trial_draws(scene, k, sweep, m))(member_keys, params.max_move)
+    if randomness is None:
+        randomness = ensemble_randomness(scene, order_key, member_keys, state.sweep[0], params.max_move)
+    order, displacement, log_u = randomness
     new_positions, accepted = _sequential_core(scene, order, displacement, log_u, state.positions,
                                                state.active, state.neighbours, diameters, weights,
                                                params)
@@ -629,8 +645,15 @@ def maybe_rebuild(scene, spec: nbr_lib.NeighbourSpec, state: PackingState, param
 
 
 def ensemble_sweep(scene, spec, order_key, member_keys, state, params, diameters, weights, *,
-                   cell_capacity: int = 0, independent_orders: bool = False):
-    """Rebuild the lists if needed, then one sweep of every member with the scene's strategy."""
+                   cell_capacity: int = 0, independent_orders: bool = False, randomness=None):
+    """Rebuild the lists if needed, then one sweep of every member with the scene's strategy.
+
+    ``randomness`` (sequential strategy, shared order only): the sweep's
+    :func:`ensemble_randomness`, drawn ahead by the caller.
+    """
+    if randomness is not None and (scene.strategy != "sequential" or independent_orders):
+        raise ValueError("randomness: only the sequential strategy with a shared visiting order takes "
+                         "random numbers drawn ahead")
     state, rebuilt = maybe_rebuild(scene, spec, state, params, diameters)
     if scene.strategy == "checkerboard":
         return checkerboard_sweep(scene, cell_capacity, member_keys, state, params, diameters, weights,
@@ -642,7 +665,8 @@ def ensemble_sweep(scene, spec, order_key, member_keys, state, params, diameters
             return jax.tree_util.tree_map(lambda v: v[0], (new_state, info))
 
         return jax.vmap(one)(member_keys, state, params, diameters, weights, rebuilt)
-    return sequential_sweep(scene, order_key, member_keys, state, params, diameters, weights, rebuilt)
+    return sequential_sweep(scene, order_key, member_keys, state, params, diameters, weights, rebuilt,
+                            randomness)
 
 
 # ----------------------------------------------------------------------------- init / single packing
