@@ -173,17 +173,19 @@ def unshard_ensemble(ens: run_lib.Ensemble, batch: Optional[int] = None) -> run_
 
 
 @functools.lru_cache(maxsize=None)
-def _sharded_chunk(mesh, spec, cell_capacity, independent_orders, monitor):
+def _sharded_chunk(mesh, spec, cell_capacity, independent_orders, monitor, record_every=None):
     """One jitted ``shard_map`` of the chunk body per (mesh, statics)."""
     m, t, r = P(MEMBER_AXIS), P(None, MEMBER_AXIS), P()
 
     def local(scene, order_key, member_keys, state, table, diameters, weights, monitor_state, start_index):
         return run_lib.chunk_body(scene, order_key, member_keys, state, table, diameters, weights,
                                    monitor_state, start_index, spec=spec, cell_capacity=cell_capacity,
-                                   independent_orders=independent_orders, monitor=monitor)
+                                   independent_orders=independent_orders, monitor=monitor,
+                                   record_every=record_every)
 
     # check_vma=False: the body is per-member code with no collectives; its scans mix
     # per-device carries with replicated constants, which the varying-axes check would reject.
+    # With record_every the last output is (infos, positions (S / E, B, N, 3)): members on axis 1.
     mapped = jax.shard_map(local, mesh=mesh, in_specs=(r, r, m, m, t, m, m, m, r), out_specs=(m, m, t),
                            check_vma=False)
     return jax.jit(mapped)
@@ -201,19 +203,22 @@ def _sharded_arguments(ens, table, monitor_state, start_index):
             put(jnp.asarray(start_index, jnp.int32), replicated))
 
 
-def run_chunk_sharded(ens: run_lib.Ensemble, table, monitor=None, monitor_state=None, start_index=0):
+def run_chunk_sharded(ens: run_lib.Ensemble, table, monitor=None, monitor_state=None, start_index=0,
+                      record_every=None):
     """:func:`hsjax.run.run_chunk` of a sharded ensemble (``ens.sharding`` set).
 
     Places the (length, B) ``table`` with ``P(None, "members")``, the monitor state (every leaf
     with leading B) and, if they were moved (after a reallocation), the state and member arrays
     with ``P("members")`` (``device_put`` of an array already placed so is free), then runs each
-    device's members. Returns ``(state, monitor_state, infos)`` sharded the same way.
+    device's members. Returns ``(state, monitor_state, infos)`` sharded the same way; with
+    ``record_every`` the last is ``(infos, positions)`` (:func:`hsjax.run.chunk_body`).
     """
     if ens.sharding is None:
         raise ValueError("ens: not sharded (ens.sharding is None); use hsjax.parallel.shard_ensemble")
     if np.shape(table.temperature)[1:] != (ens.size,):
         raise ValueError(f"table: expected (length, B = {ens.size}) leaves, got {np.shape(table.temperature)}")
-    fn = _sharded_chunk(ens.sharding.mesh, ens.spec, ens.cell_capacity, ens.independent_orders, monitor)
+    fn = _sharded_chunk(ens.sharding.mesh, ens.spec, ens.cell_capacity, ens.independent_orders, monitor,
+                        record_every)
     return fn(*_sharded_arguments(ens, table, monitor_state, start_index))
 
 

@@ -4,7 +4,11 @@ A chunk is one jitted ``lax.scan`` over ``chunk`` sweeps of the whole ensemble. 
 the Verlet lists when needed, makes one sweep of every member and updates an optional per-member
 *monitor* (for example a pour's convergence test, which freezes a member once it has settled, so
 converged members stop changing while the rest go on). The body emits reduced per-sweep
-observables (:class:`~hsjax.state.SweepInfo`), never configurations.
+observables (:class:`~hsjax.state.SweepInfo`), and configurations only when asked to record
+them every E sweeps (``record_every``: a sample's records, made inside the scan, so a chunk holds
+many of them). A long chunk of a small system draws the random numbers of a block of sweeps at
+once, ahead of the sweeps (:func:`random_block`); the numbers, and so the trajectory, are the
+same.
 
 Between chunks the host:
 
@@ -329,32 +333,144 @@ class Monitor(NamedTuple):
     frozen: Callable
 
 
-def chunk_body(scene, order_key, member_keys, state, table, diameters, weights, monitor_state,
-               start_index, *, spec, cell_capacity, independent_orders, monitor):
-    """One chunk of sweeps as a ``lax.scan`` (traced; :func:`run_chunk` jits it, and
-    :mod:`hsjax.parallel` runs the same body under ``shard_map``). Returns ``(state,
-    monitor_state, infos)``."""
-    TRACE_COUNTER["chunk"] += 1
+# Random numbers are drawn ahead for blocks of sweeps of at most RANDOM_BLOCK_TRIALS trial moves
+# (members x spheres x sweeps; 1 MB per float32 array). Drawn in the sweep, the handful of numbers
+# a small system needs cost more than its sweep (a threefry call and its fold_ins per sweep, for
+# any size); drawn vectorised over a block they cost next to nothing: the sweep of one sphere x 4
+# members is about 8x cheaper, of 64 x 4 about 3x (experiments/bench_sampling.py). Drawing ahead
+# about doubles the chunk's compile time, so only chunks of at least RANDOM_AHEAD_MIN_TRIALS trial
+# moves do it (the sampling chunks of hsjax.protocols.sample are sized above it).
+RANDOM_BLOCK_TRIALS = 1 << 16
+RANDOM_AHEAD_MIN_TRIALS = 1 << 16
 
-    def body(carry, x):
+
+def random_block(scene, batch: int, sweeps: int, independent_orders: bool = False) -> int:
+    """The most sweeps whose random numbers a chunk of ``sweeps`` sweeps of ``batch`` members
+    draws at once (1: each sweep draws its own).
+
+    Only the sequential strategy with a shared visiting order draws ahead
+    (:func:`hsjax.metropolis.ensemble_randomness`); the numbers are the same either way.
+    """
+    trials = int(batch) * scene.num_spheres
+    if scene.strategy != "sequential" or independent_orders or trials * int(sweeps) < RANDOM_AHEAD_MIN_TRIALS:
+        return 1
+    return max(1, RANDOM_BLOCK_TRIALS // trials)
+
+
+def _divisor_at_most(n: int, cap: int) -> int:
+    """The largest divisor of ``n`` that is ``<= cap`` (at least 1)."""
+    for d in range(max(1, min(n, cap)), 0, -1):
+        if n % d == 0:
+            return d
+    return 1
+
+
+def _grouped_scan(f, carry, xs, size):
+    """``lax.scan`` of ``f`` over consecutive groups of ``size`` along the leading axis of ``xs``
+    (which it must divide); ``f`` sees xs with a leading axis of ``size``."""
+    grouped = jax.tree_util.tree_map(lambda v: v.reshape((-1, size) + v.shape[1:]), xs)
+    return jax.lax.scan(f, carry, grouped)
+
+
+def _merge_leading(tree):
+    """Merge the two leading axes of every leaf: (G, L, ...) -> (G L, ...)."""
+    return jax.tree_util.tree_map(lambda v: v.reshape((-1,) + v.shape[2:]), tree)
+
+
+def chunk_body(scene, order_key, member_keys, state, table, diameters, weights, monitor_state,
+               start_index, *, spec, cell_capacity, independent_orders, monitor, record_every=None,
+               draw_block=None):
+    """One chunk of sweeps as nested ``lax.scan``s (traced; :func:`run_chunk` jits it, and
+    :mod:`hsjax.parallel` runs the same body under ``shard_map``).
+
+    Args:
+        table: (S, B) :class:`SweepParams`, one row per sweep.
+        record_every: ``None``, or E dividing S: also emit the positions after every E-th sweep
+            of the chunk, (S / E, B, N, 3) [length].
+        draw_block: the most sweeps whose random numbers are drawn at once (default
+            :func:`random_block`; 1 draws them in each sweep). Any value gives the same
+            trajectory.
+
+    Returns:
+        ``(state, monitor_state, infos)``: infos a :class:`SweepInfo` of (S, B) leaves, or with
+        ``record_every`` the pair ``(infos, positions)``.
+    """
+    TRACE_COUNTER["chunk"] += 1
+    batch = state.positions.shape[0]
+    num = table.temperature.shape[0]
+    if draw_block is None:
+        draw_block = random_block(scene, batch, num, independent_orders)
+    draw_block = max(1, int(draw_block))
+    every = None if record_every is None else int(record_every)
+    if every is not None and (every < 1 or num % every):
+        raise ValueError(f"record_every: must divide the chunk's {num} sweeps, got {record_every!r}")
+
+    def sweep(carry, x):
         st, mstate, frozen_mon = carry
-        par, idx = x
+        par, idx, randomness = x
         par = par._replace(frozen=par.frozen | frozen_mon)
         st, info = mp.ensemble_sweep(scene, spec, order_key, member_keys, st, par, diameters, weights,
-                                     cell_capacity=cell_capacity,
-                                     independent_orders=independent_orders)
+                                     cell_capacity=cell_capacity, independent_orders=independent_orders,
+                                     randomness=randomness)
         if monitor is not None:
             mstate, frozen_mon = monitor.update(mstate, info, idx, par.frozen)
         return (st, mstate, frozen_mon), info
 
-    batch = state.positions.shape[0]
+    def draw_ahead(carry, xs):
+        """xs with the random numbers of all its sweeps. Every sweep of a chunk advances the sweep
+        counter by one (frozen ones too), so sweep j of xs draws with the counter at its start + j."""
+        par, idx, _ = xs
+        counter = carry[0].sweep[0] + jnp.arange(idx.shape[0], dtype=carry[0].sweep.dtype)
+        randomness = jax.vmap(lambda c, m: mp.ensemble_randomness(scene, order_key, member_keys, c, m))(
+            counter, par.max_move)
+        return par, idx, randomness
+
+    def in_blocks(carry, xs, size):
+        """The sweeps of xs in blocks of ``size`` (dividing them), each block's random numbers drawn
+        ahead (size 1: each sweep draws its own). Returns ``(carry, infos)``."""
+        if size == 1:
+            return jax.lax.scan(sweep, carry, xs)
+        block = lambda c, x: jax.lax.scan(sweep, c, draw_ahead(c, x))  # noqa: E731
+        if size == xs[1].shape[0]:
+            return block(carry, xs)
+        carry, infos = _grouped_scan(block, carry, xs, size)
+        return carry, _merge_leading(infos)
+
+    def then_record(run):
+        """``run`` (sweeps), then emit the positions it ends with."""
+        def body(carry, xs):
+            carry, infos = run(carry, xs)
+            return carry, (infos, carry[0].positions)
+        return body
+
     frozen0 = jnp.zeros((batch,), bool)
     if monitor is not None:
         frozen0 = monitor.frozen(monitor_state)
-    num = table.temperature.shape[0]
     index = start_index + jnp.arange(num, dtype=jnp.int32)
-    (state, monitor_state, _), infos = jax.lax.scan(body, (state, monitor_state, frozen0), (table, index))
-    return state, monitor_state, infos
+    carry, xs = (state, monitor_state, frozen0), (table, index, None)
+    if every is None:
+        carry, infos = in_blocks(carry, xs, _divisor_at_most(num, draw_block))
+    elif every <= draw_block:
+        # a block of random numbers covers whole records: draw for the block, record every E sweeps
+        size = every * _divisor_at_most(num // every, draw_block // every)
+
+        def records_of_block(carry, xs):
+            if size > 1:
+                xs = draw_ahead(carry, xs)
+            carry, (infos, positions) = _grouped_scan(
+                then_record(lambda c, x: jax.lax.scan(sweep, c, x)), carry, xs, every)
+            return carry, (_merge_leading(infos), positions)
+
+        carry, (infos, positions) = _grouped_scan(records_of_block, carry, xs, size)
+        infos, positions = _merge_leading(infos), _merge_leading(positions)
+    else:
+        # a record covers whole blocks of random numbers
+        size = _divisor_at_most(every, draw_block)
+        carry, (infos, positions) = _grouped_scan(then_record(lambda c, x: in_blocks(c, x, size)), carry, xs,
+                                                  every)
+        infos = _merge_leading(infos)
+    state, monitor_state, _ = carry
+    return state, monitor_state, (infos if every is None else (infos, positions))
 
 
 _SHARDED_RUNNER = [None]  # set by register_sharded_runner
@@ -362,23 +478,36 @@ _SHARDED_RUNNER = [None]  # set by register_sharded_runner
 
 def register_sharded_runner(runner) -> None:
     """Set the function that runs a chunk of a sharded ensemble (``hsjax.parallel`` does, on
-    import): ``runner(ens, table, monitor, monitor_state, start_index)``."""
+    import): ``runner(ens, table, monitor, monitor_state, start_index)``, and with
+    ``record_every=E`` (a keyword, given only when recording) the chunk that also emits positions."""
     _SHARDED_RUNNER[0] = runner
 
 
-_chunk_jit = jax.jit(chunk_body, static_argnames=("spec", "cell_capacity", "independent_orders", "monitor"))
+_chunk_jit = jax.jit(chunk_body, static_argnames=("spec", "cell_capacity", "independent_orders", "monitor",
+                                                  "record_every", "draw_block"))
 
 
-def run_chunk(ens: Ensemble, table: SweepParams, monitor=None, monitor_state=None, start_index=0):
-    """Run one chunk (no host checks). Returns ``(state, monitor_state, infos (S, B))``."""
+def run_chunk(ens: Ensemble, table: SweepParams, monitor=None, monitor_state=None, start_index=0,
+              record_every=None, draw_block=None):
+    """Run one chunk (no host checks). Returns ``(state, monitor_state, infos (S, B))``, and with
+    ``record_every`` (see :func:`chunk_body`) ``(state, monitor_state, infos, positions (S / E, B,
+    N, 3))``."""
     if ens.sharding is not None:
         # only hsjax.parallel shards an ensemble, and it registers its runner when imported: this
         # module needs no import of it (parallel builds on run, not the reverse)
-        return _SHARDED_RUNNER[0](ens, table, monitor, monitor_state, start_index)
-    return _chunk_jit(ens.scene, ens.order_key, ens.member_keys, ens.state, table, ens.diameters,
-                      ens.weights, monitor_state, jnp.asarray(start_index, jnp.int32), spec=ens.spec,
-                      cell_capacity=ens.cell_capacity, independent_orders=ens.independent_orders,
-                      monitor=monitor)
+        if record_every is None:
+            return _SHARDED_RUNNER[0](ens, table, monitor, monitor_state, start_index)
+        state, mstate, (infos, positions) = _SHARDED_RUNNER[0](ens, table, monitor, monitor_state, start_index,
+                                                               record_every=record_every)
+        return state, mstate, infos, positions
+    out = _chunk_jit(ens.scene, ens.order_key, ens.member_keys, ens.state, table, ens.diameters,
+                     ens.weights, monitor_state, jnp.asarray(start_index, jnp.int32), spec=ens.spec,
+                     cell_capacity=ens.cell_capacity, independent_orders=ens.independent_orders,
+                     monitor=monitor, record_every=record_every, draw_block=draw_block)
+    if record_every is None:
+        return out
+    state, mstate, (infos, positions) = out
+    return state, mstate, infos, positions
 
 
 @dataclasses.dataclass
@@ -441,6 +570,9 @@ def run_sweeps(
     warmup: bool = False,
     max_reruns: int = 20,
     postfix_fn: Optional[Callable] = None,
+    record_every: Optional[int] = None,
+    record_fn: Optional[Callable] = None,
+    surplus_advances_counter: bool = True,
 ) -> RunResult:
     """Run ``num_sweeps`` sweeps of the ensemble in chunks of ``chunk``.
 
@@ -461,6 +593,16 @@ def run_sweeps(
         warmup: compile on a throw-away copy first so ``wall_time`` excludes compilation.
         postfix_fn: ``postfix_fn(monitor_state, infos_chunk) -> dict`` of extra progress-bar
             fields (for example members converged).
+        record_every: record configurations from inside the chunks: the positions after every
+            ``record_every``-th sweep of each chunk (``chunk`` must be a multiple of it), and
+            after the run's last sweep.
+        record_fn: ``record_fn(positions (k, B, N, 3) numpy [length], sweeps (k,))`` with each
+            chunk's records (``sweeps`` counts from this run's sweep 0, like ``done``), called
+            before ``callback``.
+        surplus_advances_counter: the frozen sweeps past ``num_sweeps`` that fill the last chunk
+            advance the sweep counter, hence every later random number, like real sweeps (the
+            default, as every protocol has always run); ``False`` winds the counter back to the
+            sweeps asked for, so that what follows does not depend on the chunk length.
 
     Raises:
         RuntimeError: on a non-finite coordinate, or overflow persisting after ``max_reruns``.
@@ -471,6 +613,14 @@ def run_sweeps(
         raise ValueError(f"chunk: expected an integer >= 1, got {chunk!r}")
     if isinstance(start, bool) or not isinstance(start, (int, np.integer)) or not 0 <= start <= num_sweeps:
         raise ValueError(f"start: expected an integer in [0, num_sweeps = {num_sweeps}], got {start!r}")
+    if record_fn is not None and record_every is None:
+        raise ValueError("record_fn: records need record_every (the sweeps between them)")
+    if record_every is not None:
+        if isinstance(record_every, bool) or not isinstance(record_every, (int, np.integer)) or record_every < 1:
+            raise ValueError(f"record_every: expected an integer >= 1, got {record_every!r}")
+        if chunk % record_every:
+            raise ValueError(f"chunk: must be a multiple of record_every = {record_every}, got {chunk}")
+        record_every = int(record_every)
     first_sweep = int(start)
     scene = ens.scene
     batch = ens.size
@@ -490,7 +640,7 @@ def run_sweeps(
     collected = []
     if warmup and num_sweeps > done:
         table = table_fn(done, chunk)
-        jax.block_until_ready(run_chunk(ens, table, monitor, monitor_state, done))
+        jax.block_until_ready(run_chunk(ens, table, monitor, monitor_state, done, record_every))
     # A resumed run whose monitor had already stopped it runs nothing (running a frozen chunk
     # would still advance the sweep counter and shift every later random number).
     stopped = stop_fn is not None and monitor_state is not None and bool(stop_fn(monitor_state))
@@ -501,7 +651,8 @@ def run_sweeps(
             surplus = jnp.arange(length) >= (num_sweeps - done)
             table = table._replace(frozen=table.frozen | surplus[:, None])
         tick = time.perf_counter()
-        state, new_mstate, infos = run_chunk(ens, table, monitor, monitor_state, done)
+        out = run_chunk(ens, table, monitor, monitor_state, done, record_every)
+        state, new_mstate, infos = out[:3]
         error = int(np.bitwise_or.reduce(np.asarray(state.error)))
         elapsed = time.perf_counter() - tick
         if error & OVERFLOW_BITS:
@@ -521,11 +672,19 @@ def run_sweeps(
             raise RuntimeError("a non-finite coordinate appeared; this is a bug, please report it "
                                f"(scene {scene.to_dict()})")
         wall += elapsed
+        keep = min(length, num_sweeps - done)
+        if keep < length and not surplus_advances_counter:
+            state = state._replace(sweep=state.sweep - (length - keep))
         ens = dataclasses.replace(ens, state=state)
         monitor_state = new_mstate
         infos_np = {k: np.asarray(v) for k, v in infos._asdict().items()}
-        keep = min(length, num_sweeps - done)
         infos_np = {k: v[:keep] for k, v in infos_np.items()}
+        if record_fn is not None:
+            # the records whose sweeps began before the end; the last one may end in frozen
+            # surplus sweeps, which change nothing: it is the configuration at num_sweeps
+            kept = -(-keep // record_every)
+            record_fn(np.asarray(out[3][:kept]),
+                      done + np.minimum(record_every * np.arange(1, kept + 1), keep))
         trials += int(infos_np["attempted"].sum())
         collected.append(infos_np)
         done += keep
