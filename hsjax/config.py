@@ -32,7 +32,8 @@ Contract (keys are case-sensitive; unknown keys are an error)::
                                     # or schedules = [...] (K schedules, members in K equal groups);
                                     # needs thermal = true (see hsjax.schedules); chunk
     [[protocol]]
-    kind = "sample"                 # sweeps, equilibrate, every
+    kind = "sample"                 # sweeps, equilibrate, every (sweeps between records),
+                                    # chunk (default: sized for throughput)
 
 A size scan is a scene file with a ``[scan]`` table instead of ``n`` and ``diameter``::
 

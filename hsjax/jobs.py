@@ -295,7 +295,7 @@ def _run_protocol(kind, ens, options, *, progress, resume, on_chunk):
     if kind == "sample":
         run_res, samples, sample_sweeps = protocols_lib.sample(
             ens, opts["sweeps"], equilibrate=opts["equilibrate"],
-            every=opts["every"], progress=progress, resume=resume, on_chunk=on_chunk)
+            every=opts["every"], chunk=opts.get("chunk"), progress=progress, resume=resume, on_chunk=on_chunk)
         ens = run_res.ensemble
         result = dict(kind="sample", sweeps=int(opts["sweeps"] + opts["equilibrate"]),
                       samples=int(samples.shape[1]))

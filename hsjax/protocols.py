@@ -742,10 +742,69 @@ def anneal(ens: run_lib.Ensemble, schedules, *, members=None, chunk: int = _ANNE
 
 
 # ----------------------------------------------------------------------------- sample
+# A sampling chunk is sized for throughput, not by ``every``: at least this many trial moves
+# (members x spheres x sweeps), which amortises the host's round trip between chunks (tables,
+# checks, copies: about a millisecond) even for one sphere, and its records held within
+# SAMPLE_CHUNK_BYTES.
+SAMPLE_CHUNK_TRIALS = 1 << 18
+SAMPLE_CHUNK_BYTES = 64 << 20
+
+
+def sample_chunks(ens, sweeps: int, every: int, equilibrate: int = 0):
+    """``(equilibration chunk, sampling chunk)`` [sweeps] that :func:`sample` runs by default.
+
+    The sampling chunk is a whole number of records (a multiple of ``every``) worth at least
+    :data:`SAMPLE_CHUNK_TRIALS` trial moves, its records within :data:`SAMPLE_CHUNK_BYTES`, and no
+    longer than the run needs; the equilibration chunk follows the same trial target. A run
+    longer than one chunk gets the same chunk whatever its length (one compilation for them all),
+    and no chunk length changes a sample.
+    """
+    batch, n = ens.size, ens.scene.num_spheres
+    target = -(-SAMPLE_CHUNK_TRIALS // (batch * n))  # sweeps
+    record_bytes = batch * n * 3 * np.dtype(ens.scene.dtype).itemsize
+    most_records = max(1, min(-(-target // every), SAMPLE_CHUNK_BYTES // record_bytes))
+    records = max(1, -(-int(sweeps) // every))
+    return max(1, min(target, int(equilibrate))), every * min(most_records, records)
+
+
+def _counter_padding(sweeps: int, block: int) -> int:
+    """Frozen sweeps that fill the last of the ``block``-sweep blocks of a ``sweeps``-sweep phase."""
+    return -int(sweeps) % int(block) if sweeps else 0
+
+
+def _advance_counter(ens, sweeps: int):
+    """The ensemble with its sweep counter (the position of every random number) ``sweeps`` on."""
+    if not sweeps:
+        return ens
+    state = ens.state
+    return dataclasses.replace(ens, state=state._replace(sweep=state.sweep + int(sweeps)))
+
+
 def sample(ens: run_lib.Ensemble, sweeps: int, *, equilibrate: int = _SAMPLE.equilibrate,
-           every: int = _SAMPLE.every,
+           every: int = _SAMPLE.every, chunk: Optional[int] = _SAMPLE.chunk,
            progress=False, callback=None, resume=None, on_chunk=None):
     """Equilibrate, then record configurations every ``every`` sweeps.
+
+    ``every`` says how often a configuration is recorded, not how often the host runs: each jitted
+    chunk emits the positions after every ``every``-th of its sweeps (and the last sweep's), and
+    its length is chosen for throughput (:func:`sample_chunks`) unless ``chunk`` is given. The
+    samples are those at sweeps ``equilibrate + every, equilibrate + 2 every, ...`` and at
+    ``equilibrate + sweeps``.
+
+    The sweep counter, which positions every random number (:mod:`hsjax.rng`), advances over a
+    whole number of blocks of ``min(every, equilibrate)`` sweeps while equilibrating and of
+    ``every`` sweeps while sampling, the last block of each partly frozen: a fixed convention, so
+    neither the samples nor the final state depend on the chunk length.
+
+    Args:
+        ens: the ensemble.
+        sweeps: sweeps sampled (after the equilibration).
+        equilibrate: sweeps run first, unrecorded.
+        every: sweeps between recorded configurations.
+        chunk: sweeps per jitted chunk, a multiple of ``every`` (None: sized for throughput by
+            :func:`sample_chunks`); the equilibration runs in chunks of ``min(chunk, equilibrate)``.
+        progress, callback, resume, on_chunk: as :func:`pour` (``callback`` and ``on_chunk`` are
+            called after every chunk).
 
     Returns:
         ``(run_result, samples (B, S, N, 3) numpy, sample_sweeps (S,))``.
@@ -755,15 +814,24 @@ def sample(ens: run_lib.Ensemble, sweeps: int, *, equilibrate: int = _SAMPLE.equ
             raise ValueError(f"{name}: expected an integer >= 0, got {value!r}")
     if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1:
         raise ValueError(f"every: expected an integer >= 1, got {every!r}")
+    every, sweeps, equilibrate = int(every), int(sweeps), int(equilibrate)
+    if chunk is not None:
+        if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1 or chunk % every:
+            raise ValueError(f"chunk: expected a multiple of every = {every} (whole records per chunk), "
+                             f"got {chunk!r}")
+        eq_chunk, sample_chunk = min(int(chunk), max(equilibrate, 1)), int(chunk)
+    else:
+        eq_chunk, sample_chunk = sample_chunks(ens, sweeps, every, equilibrate)
     phase, start = 0, 0
-    samples, sample_sweeps = [], []
+    samples, sample_sweeps = [], []  # (B, k, N, 3) arrays, one per chunk; ints
     if resume is not None:
         phase, start = int(resume["phase"]), int(resume["sweep"])
-        samples = [np.asarray(x) for x in resume["samples"]]
+        # a position written before the chunks held several records has one (B, N, 3) per record
+        samples = [x if x.ndim == 4 else x[:, None] for x in map(np.asarray, resume["samples"])]
         sample_sweeps = [int(v) for v in np.asarray(resume["sample_sweeps"]).ravel()]
 
     def position(ph, done):
-        # a list of the (B, N, 3) samples (references, not a copy: positions are made every chunk)
+        # the list of the chunks' samples (references, not copies: each chunk makes new arrays)
         return dict(phase=ph, sweep=int(done), samples=list(samples),
                     sample_sweeps=np.asarray(sample_sweeps, np.int64))
 
@@ -773,24 +841,29 @@ def sample(ens: run_lib.Ensemble, sweeps: int, *, equilibrate: int = _SAMPLE.equ
             if on_chunk is not None:
                 on_chunk(e, infos, position(0, done))
 
-        eq = run_lib.run_sweeps(ens, int(equilibrate), chunk=min(int(every), int(equilibrate)),
-                                start=start, callback=eq_hook, progress=progress, description="equilibrate")
-        ens = eq.ensemble
+        eq = run_lib.run_sweeps(ens, equilibrate, chunk=eq_chunk, start=start, callback=eq_hook,
+                                progress=progress, description="equilibrate", surplus_advances_counter=False)
+        ens = _advance_counter(eq.ensemble, _counter_padding(equilibrate, min(every, equilibrate)))
         runs.append(eq)
         start = 0
     phase = 1
 
-    def record(e, done, infos_chunk, mstate):
-        samples.append(np.asarray(e.state.positions))
-        sample_sweeps.append(int(equilibrate) + done)
+    def record(positions, done):
+        samples.append(np.ascontiguousarray(np.swapaxes(positions, 0, 1)))
+        sample_sweeps.extend(int(equilibrate + d) for d in done)
+
+    def hook(e, done, infos_chunk, mstate):
         if callback is not None:
             callback(e, done, infos_chunk, mstate)
         if on_chunk is not None:
             on_chunk(e, infos_chunk, position(1, done))
 
-    result = run_lib.run_sweeps(ens, int(sweeps), chunk=int(every), start=start, callback=record,
-                                progress=progress, description="sample")
+    result = run_lib.run_sweeps(ens, sweeps, chunk=sample_chunk, start=start, callback=hook,
+                                progress=progress, description="sample", record_every=every,
+                                record_fn=record, surplus_advances_counter=False)
     runs.append(result)
-    result = merge_runs(runs, result.ensemble)
-    stack = np.stack(samples, axis=1) if samples else np.zeros((ens.size, 0, ens.scene.num_spheres, 3))
+    final = _advance_counter(result.ensemble, _counter_padding(sweeps, every))
+    result = merge_runs(runs, final)
+    batch, n = ens.size, ens.scene.num_spheres
+    stack = np.concatenate(samples, axis=1) if samples else np.zeros((batch, 0, n, 3))
     return result, stack, np.asarray(sample_sweeps)

@@ -370,7 +370,10 @@ class SampleSettings(_Settings):
     Attributes:
         sweeps: sweeps sampled.
         equilibrate: sweeps run first, unrecorded.
-        every: sweeps between recorded configurations.
+        every: sweeps between recorded configurations (recorded inside the jitted chunks: it
+            does not set how often the host runs).
+        chunk: sweeps per jitted chunk, a multiple of every (None: sized for throughput; no
+            chunk length changes a sample).
     """
 
     KIND: ClassVar[str] = "sample"
@@ -379,6 +382,7 @@ class SampleSettings(_Settings):
     sweeps: int = 1000
     equilibrate: int = 0
     every: int = 100
+    chunk: Optional[int] = None
     given: Optional[Tuple[str, ...]] = dataclasses.field(default=None, compare=False, repr=False)
 
     @classmethod
@@ -390,6 +394,12 @@ class SampleSettings(_Settings):
             out["equilibrate"] = _int(name("equilibrate"), out["equilibrate"], low=0)
         if "every" in out:
             out["every"] = _int(name("every"), out["every"], low=1)
+        if out.get("chunk") is not None:
+            out["chunk"] = _int(name("chunk"), out["chunk"], low=1)
+            every = out.get("every", cls.every)
+            if out["chunk"] % every:
+                raise ConfigError(f"{name('chunk')}: must be a multiple of {name('every')} = {every} (whole "
+                                  f"records per chunk), got {out['chunk']}")
         return out
 
 

@@ -39,6 +39,7 @@ chunk = 50
 kind = "sample"
 sweeps = 100
 every = 50
+chunk = 50  # two chunks, so that a run can stop inside the sample
 """
 
 
