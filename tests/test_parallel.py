@@ -132,7 +132,8 @@ def reference(folder, launched):
                 energy=poured.run.infos["potential_energy"], accepted=poured.run.infos["accepted"],
                 passes=poured.passes, final_energy=protocols.member_energies(poured.run.ensemble),
                 cb_positions=np.asarray(ran.ensemble.state.positions),
-                cb_energy=ran.infos["potential_energy"], cb_accepted=ran.infos["accepted"])
+                cb_energy=ran.infos["potential_energy"], cb_accepted=ran.infos["accepted"],
+                samples=protocols.sample(ens, 12, every=3, chunk=6)[1])
 
 
 # Runs with two CPU devices; writes what it saw to OUT (npz) and the checks to OUT.json.
@@ -155,6 +156,7 @@ SHARDED = textwrap.dedent("""
     checks["monitor"] = spec_of(poured.run.monitor_state.passes)
     monitor, mstate = protocols.pour_monitor(spec.scene, criterion="passes", max_sweeps=SWEEPS, batch=BATCH)
     checks["collectives_pour"] = parallel.chunk_collectives(sharded, SWEEPS, monitor, mstate)
+    samples = protocols.sample(sharded, 12, every=3, chunk=6)[1]  # records made inside the sharded scan
     try:
         parallel.shard_ensemble(run.select_members(ens, [0, 1, 2]))
         checks["odd_error"] = ""
@@ -178,7 +180,7 @@ SHARDED = textwrap.dedent("""
              pad_positions=np.asarray(pad_pour.run.ensemble.state.positions),
              back_positions=np.asarray(back.state.positions),
              cb_positions=dist.positions, cb_energy=dist.infos["potential_energy"],
-             cb_accepted=dist.infos["accepted"])
+             cb_accepted=dist.infos["accepted"], samples=samples)
     with open(out + ".json", "w") as f:
         json.dump(checks, f)
 """)
@@ -199,7 +201,8 @@ def test_sharded_over_two_devices_is_bit_identical_and_stays_sharded(reference, 
     assert "all-reduce" in checks["collectives_sum"]
     assert "B = 3" in checks["odd_error"] and "pad=True" in checks["odd_error"]
     assert checks["padded_size"] == 4
-    for key in ("positions", "energy", "accepted", "passes", "cb_positions", "cb_energy", "cb_accepted"):
+    for key in ("positions", "energy", "accepted", "passes", "cb_positions", "cb_energy", "cb_accepted",
+                "samples"):
         assert np.array_equal(got[key], reference[key]), key
     # padding with a duplicate leaves the real members untouched
     assert np.array_equal(got["pad_positions"][:3], reference["positions"][:3])
