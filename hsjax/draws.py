@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from . import rng as rng_lib
 
 __all__ = ["uniform_symmetric", "cube_uniform", "log_uniform", "rounded", "visiting_order", "trial_draws",
-           "sweep_randomness"]
+           "sweep_randomness", "ensemble_randomness"]
 
 
 def uniform_symmetric(bits, dtype):
@@ -95,3 +95,16 @@ def trial_draws(scene, member_key, sweep, max_move):
 def sweep_randomness(scene, order_key, member_key, sweep, max_move):
     """Random numbers of one sequential sweep of one member: ``(order, displacement, log_u)``."""
     return (visiting_order(scene, order_key, sweep),) + trial_draws(scene, member_key, sweep, max_move)
+
+
+def ensemble_randomness(scene, order_key, member_keys, sweep, max_move):
+    """Random numbers of one sequential sweep of B members sharing a visiting order:
+    ``(order (N,), displacement (B, N, 3) [length], log_u (B, N))``.
+
+    A pure function of ``(keys, sweep, max_move (B,))``: ``jax.vmap`` over sweeps draws several
+    sweeps' numbers at once (bit for bit the same), which :mod:`hsjax.run` does for small systems,
+    whose sweeps are otherwise dominated by the per-sweep cost of drawing them.
+    """
+    order = visiting_order(scene, order_key, sweep)
+    displacement, log_u = jax.vmap(lambda k, m: trial_draws(scene, k, sweep, m))(member_keys, max_move)
+    return order, displacement, log_u

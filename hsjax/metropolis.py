@@ -70,6 +70,7 @@ __all__ = [
     "init",
     "ensemble_init",
     "sweep_randomness",
+    "ensemble_randomness",
     "sequential_sweep",
     "checkerboard_sweep",
     "ensemble_sweep",
@@ -83,6 +84,7 @@ __all__ = [
 visiting_order = draws.visiting_order
 trial_draws = draws.trial_draws
 sweep_randomness = draws.sweep_randomness
+ensemble_randomness = draws.ensemble_randomness
 CheckerboardSpec = checkerboard.CheckerboardSpec
 checkerboard_capacity = checkerboard.checkerboard_capacity
 checkerboard_capacity_for_scene = checkerboard.checkerboard_capacity_for_scene
@@ -162,7 +164,7 @@ def _finish(state, new_positions, sweep_increment=1):
 
 
 def sequential_sweep(scene, order_key, member_keys, state: PackingState, params: SweepParams,
-                     diameters, weights, rebuilt=None):
+                     diameters, weights, rebuilt=None, randomness=None):
     """One sequential sweep of B members sharing a visiting order (batched state, leading B).
 
     The neighbour list must be valid for this sweep (see :func:`maybe_rebuild`).
@@ -172,11 +174,13 @@ def sequential_sweep(scene, order_key, member_keys, state: PackingState, params:
         state: batched :class:`PackingState`; params: :class:`SweepParams` with (B,) leaves.
         diameters, weights: (B, N) from :func:`member_arrays`.
         rebuilt: optional (B,) bool to report in the info.
+        randomness: optional ``ensemble_randomness(scene, order_key, member_keys, state.sweep[0],
+            params.max_move)``, drawn ahead by the caller (default: drawn here).
     """
     state = _apply_lift(scene, state, params)
-    sweep = state.sweep[0]
-    order = visiting_order(scene, order_key, sweep)
-    displacement, log_u = jax.vmap(lambda k, m: trial_draws(scene, k, sweep, m))(member_keys, params.max_move)
+    if randomness is None:
+        randomness = draws.ensemble_randomness(scene, order_key, member_keys, state.sweep[0], params.max_move)
+    order, displacement, log_u = randomness
     if state.positions.shape[0] == 1 and state.neighbours.shape[-1] > 0:
         # One packing with a list: own-move tests first, neighbours for the survivors only.
         one = jax.tree_util.tree_map(lambda v: v[0], params)
@@ -209,8 +213,15 @@ def checkerboard_sweep(scene, cell_capacity, member_keys, state, params, diamete
 
 
 def ensemble_sweep(scene, spec, order_key, member_keys, state, params, diameters, weights, *,
-                   cell_capacity: int = 0, independent_orders: bool = False):
-    """Rebuild the lists if needed, then one sweep of every member with the scene's strategy."""
+                   cell_capacity: int = 0, independent_orders: bool = False, randomness=None):
+    """Rebuild the lists if needed, then one sweep of every member with the scene's strategy.
+
+    ``randomness`` (sequential strategy, shared order only): the sweep's
+    :func:`hsjax.draws.ensemble_randomness`, drawn ahead by the caller.
+    """
+    if randomness is not None and (scene.strategy != "sequential" or independent_orders):
+        raise ValueError("randomness: only the sequential strategy with a shared visiting order takes "
+                         "random numbers drawn ahead")
     state, rebuilt = nbr_lib.update(scene, spec, state, params, diameters)
     if scene.strategy == "checkerboard":
         return checkerboard_sweep(scene, cell_capacity, member_keys, state, params, diameters, weights,
@@ -222,7 +233,8 @@ def ensemble_sweep(scene, spec, order_key, member_keys, state, params, diameters
             return jax.tree_util.tree_map(lambda v: v[0], (new_state, info))
 
         return jax.vmap(one)(member_keys, state, params, diameters, weights, rebuilt)
-    return sequential_sweep(scene, order_key, member_keys, state, params, diameters, weights, rebuilt)
+    return sequential_sweep(scene, order_key, member_keys, state, params, diameters, weights, rebuilt,
+                            randomness)
 
 
 # ----------------------------------------------------------------------------- init / single packing
