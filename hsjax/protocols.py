@@ -755,16 +755,24 @@ def sample_chunks(ens, sweeps: int, every: int, equilibrate: int = 0):
 
     The sampling chunk is a whole number of records (a multiple of ``every``) worth at least
     :data:`SAMPLE_CHUNK_TRIALS` trial moves, its records within :data:`SAMPLE_CHUNK_BYTES`, and no
-    longer than the run needs; the equilibration chunk follows the same trial target. A run
-    longer than one chunk gets the same chunk whatever its length (one compilation for them all),
-    and no chunk length changes a sample.
+    longer than the run needs; where a block of random numbers drawn ahead
+    (:func:`hsjax.run.random_block`) spans several records, the chunk holds whole blocks. The
+    equilibration chunk follows the same trial target, in whole blocks. A run longer than one
+    chunk gets the same chunk whatever its length (one compilation for them all), and no chunk
+    length changes a sample.
     """
     batch, n = ens.size, ens.scene.num_spheres
     target = -(-SAMPLE_CHUNK_TRIALS // (batch * n))  # sweeps
     record_bytes = batch * n * 3 * np.dtype(ens.scene.dtype).itemsize
-    most_records = max(1, min(-(-target // every), SAMPLE_CHUNK_BYTES // record_bytes))
+    most = max(1, SAMPLE_CHUNK_BYTES // record_bytes)  # records
+    block = run_lib.random_block(ens.scene, batch, target)  # sweeps
+    per_block = max(1, block // every)  # records
+    wanted = -(-target // every)  # records
+    wanted = -(-wanted // per_block) * per_block  # in whole blocks
+    if wanted > most:  # whole blocks within the memory budget, or as many records as it holds
+        wanted = most // per_block * per_block if per_block <= most else most
     records = max(1, -(-int(sweeps) // every))
-    return max(1, min(target, int(equilibrate))), every * min(most_records, records)
+    return max(1, min(-(-target // block) * block, int(equilibrate))), every * min(wanted, records)
 
 
 def _counter_padding(sweeps: int, block: int) -> int:
