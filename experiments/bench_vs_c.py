@@ -19,19 +19,19 @@ runs
   pours exactly that many passes, ``criterion = "passes"``; ``hsjax pour`` has no start-file
   option), float32 (the default), for each B of ``--replicas`` (every member starts from the same
   positions with its own random numbers). The subprocess calls ``hsjax.cli.main`` as the console
-  script does and then prints ``hsjax.run.TRACE_COUNTER``: how often the chunk body was traced
-  (compiled). Its timings come from the run folder's ``summary.json``: ``cost.protocols[0]``
-  books the seconds of every jitted chunk, the first chunk (which compiles) apart. The *run-phase
-  rate* is the trial moves of the other chunks over their seconds; it still holds any later
-  recompilation (a trace count above 1: the bed outgrew the neighbour capacity allocated for the
-  start, and the driver regrew it). ``compile`` is the first chunk's seconds less one steady
-  chunk's; ``end-to-end`` is the subprocess's wall time (Python and JAX start-up, compile, pour,
-  outputs);
+  script does, and logs the job's booking of every jitted chunk's seconds (the bookings that
+  ``summary.json``'s ``cost`` sums) with ``hsjax.run.TRACE_COUNTER``, the count of traces
+  (compilations) of the chunk body. A chunk that traced is left out of the rate: the first
+  (compile and the first 500 passes, not separable), and any later one that recompiled after
+  the bed outgrew the neighbour capacity allocated for the start (the driver regrows it and
+  reruns the chunk). ``compile`` estimates those chunks' extra seconds from their neighbours;
+  ``end-to-end`` is the subprocess's wall time (Python and JAX start-up, compile, pour, outputs);
 * ``library``: the same pour in this process through the library's job runner
   (``hsjax.jobs.execute``, no output folder) after a warm-up run of one chunk with the same
-  shapes. A chunk hook records every chunk's seconds and whether it traced; the rate is over the
-  chunks that did not, and ``compile`` estimates the recompilations of the others (see
-  :func:`chunks_timing`). ``chunk traces`` is "warm-up + timed run".
+  shapes. A chunk hook records every chunk's seconds and whether it traced, and the rates leave
+  the traced chunks out as for the CLI (:func:`chunks_timing`); with the first chunk compiled
+  by the warm-up, the whole pour's rate is defined too. ``chunk traces`` is "warm-up + timed
+  run".
 
 Every final bed is rechecked in float64 (``hsjax.initial.check_configuration`` with d = 0.3
 exactly: overlapping pairs and centres outside the walls), and its bulk packing fraction is
@@ -42,6 +42,7 @@ the C pour times that window apart with ``--split 500``): every code's rate ther
 C rate of the same invocation (its two C runs). That window leaves the CLI's compilation out and
 treats every code alike; the falling gas of the first 500 passes, where hsjax rebuilds its
 neighbour lists nearly every sweep, is in the whole-pour rates (C and the warmed-up library).
+A row's overlaps are summed over its members.
 HOOMD-blue's row was measured separately (see ``HOOMD``), not by this script; it has a whole-pour
 figure, and its ratio is over the C pour's whole-pour rate.
 
@@ -225,37 +226,30 @@ def write_scene_file(path, args, start_path, passes):
         handle.write(text)
 
 
-def chunk_timing(summary) -> dict:
-    """Run-phase figures of one pour from a summary's ``cost`` (its one protocol's chunks)."""
-    entry = summary["cost"]["protocols"][0]
-    batch, n = int(summary["replicas"]), int(summary["scene"]["n"])
-    steady_s = entry["seconds"] - entry["first_seconds"]
-    steady_sweeps = entry["sweeps"] - entry["first_sweeps"]
-    out = dict(loop_wall_s=entry["seconds"], first_chunk_s=entry["first_seconds"], chunks=entry["chunks"],
-               sweeps=entry["sweeps"], trial_moves=int(summary["trial_moves"]))
-    # the whole pour's rate needs the first chunk without its compilation: not separable here
-    out["whole_pour_trial_moves_per_s"] = None
-    if steady_sweeps > 0 and steady_s > 0:
-        per_sweep = steady_s / steady_sweeps
-        out["trial_moves_per_s"] = steady_sweeps * batch * n / steady_s
-        out["compile_s"] = max(0.0, entry["first_seconds"] - entry["first_sweeps"] * per_sweep)
-    else:  # one chunk only: it compiled, so no run-phase rate can be separated
-        out["trial_moves_per_s"] = None
-        out["compile_s"] = None
-    return out
-
-
-# The console script ``hsjax`` is ``sys.exit(hsjax.cli.main())``; this is the same call, which then
-# also reports how often the chunk body was traced (``hsjax.run.TRACE_COUNTER``) on stderr.
-CLI_ENTRY = ("import sys\nfrom hsjax import cli, run\nstatus = cli.main(sys.argv[1:])\n"
-             "print('chunk traces:', run.TRACE_COUNTER['chunk'], file=sys.stderr)\nsys.exit(status)")
+# The console script ``hsjax`` is ``sys.exit(hsjax.cli.main())``; this is the same call, with the
+# job's chunk booking (``jobs._Job._time_chunk``, which the summary's ``cost`` is summed from)
+# also logged chunk by chunk together with ``hsjax.run.TRACE_COUNTER`` (the traces of the chunk
+# body so far), printed on stderr at the end. Nothing else changes.
+CLI_ENTRY = """
+import json, sys
+from hsjax import cli, jobs, run
+chunks, book = [], jobs._Job._time_chunk
+def logged(self, seconds, sweeps):
+    chunks.append(dict(seconds=seconds, sweeps=sweeps, traces=run.TRACE_COUNTER["chunk"]))
+    return book(self, seconds, sweeps)
+jobs._Job._time_chunk = logged
+status = cli.main(sys.argv[1:])
+print("bench_vs_c chunks:", json.dumps(chunks), file=sys.stderr)
+sys.exit(status)
+"""
 
 
 def run_cli(scene_path, out_dir, replicas):
     """``hsjax run SCENE --out DIR --replicas B`` in a subprocess, with this checkout's hsjax.
 
     Returns:
-        ``(summary dict, final positions (B, N, 3), end-to-end seconds, chunk traces)``.
+        ``(summary dict, final positions (B, N, 3), end-to-end seconds, per-chunk records)``; a
+        record is ``dict(seconds, sweeps, traces)``, ``traces`` those of that chunk.
     """
     env = dict(os.environ)
     env["PYTHONPATH"] = REPO + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
@@ -266,12 +260,17 @@ def run_cli(scene_path, out_dir, replicas):
     seconds = time.perf_counter() - t0
     if done.returncode != 0:
         raise RuntimeError(f"hsjax run failed (status {done.returncode}):\n{done.stderr[-4000:]}")
-    traces = [int(line.split(":")[1]) for line in done.stderr.splitlines() if line.startswith("chunk traces:")]
+    logged = [json.loads(line.split(":", 1)[1]) for line in done.stderr.splitlines()
+              if line.startswith("bench_vs_c chunks:")]
+    if not logged:
+        raise RuntimeError("hsjax run printed no chunk log: hsjax.jobs._Job._time_chunk has changed, update CLI_ENTRY")
+    cumulative = [0] + [c["traces"] for c in logged[-1]]
+    chunks = [dict(c, traces=cumulative[k + 1] - cumulative[k]) for k, c in enumerate(logged[-1])]
     with open(os.path.join(out_dir, "summary.json")) as handle:
         summary = json.load(handle)
     with np.load(os.path.join(out_dir, "final.npz")) as final:
         positions = np.asarray(final["positions"], np.float64)
-    return summary, positions, seconds, (traces[-1] if traces else None)
+    return summary, positions, seconds, chunks
 
 
 def run_library(scene_path, warm_path, replicas):
@@ -315,12 +314,14 @@ def run_library(scene_path, warm_path, replicas):
 
 
 def chunks_timing(chunks, batch, n) -> dict:
-    """Rates over the chunks that did not trace; the traced chunks' extra seconds as recompilation.
+    """Rates over the chunks that did not trace; the traced chunks' extra seconds as compilation.
 
-    ``trial_moves_per_s`` is over the chunks after the first (the window the CLI rows measure),
-    ``whole_pour_trial_moves_per_s`` over all. A traced chunk ran twice (the run that overflowed,
-    then the rerun with the grown capacity) and compiled once in between: its compile estimate
-    is its seconds less those of its two neighbouring chunks.
+    ``trial_moves_per_s`` is over the chunks after the first (the window every row of the table
+    compares), ``whole_pour_trial_moves_per_s`` over all of them, None when a chunk of the first
+    500 passes traced (the CLI's first chunk: its compilation and its sweeps are not separable).
+    A traced chunk ran once plus once per overflow rerun (a rerun follows a capacity regrowth,
+    which is what makes a later chunk trace), so its compile estimate is its seconds less one
+    (first chunk) or two (later chunks) of its neighbouring chunks' seconds.
     """
     def rate(selected):
         seconds = sum(c["seconds"] for c in selected)
@@ -330,15 +331,17 @@ def chunks_timing(chunks, batch, n) -> dict:
     out = dict(loop_wall_s=sum(c["seconds"] for c in chunks), chunks=len(chunks),
                sweeps=sum(c["sweeps"] for c in chunks), trial_moves=sum(c["sweeps"] for c in chunks) * batch * n,
                trial_moves_per_s=rate([chunks[k] for k in clean if k > 0]),
-               whole_pour_trial_moves_per_s=rate([chunks[k] for k in clean]))
+               whole_pour_trial_moves_per_s=rate(chunks) if len(clean) == len(chunks) else None,
+               retraced_chunks=sum(1 for k, c in enumerate(chunks) if c["traces"] and k > 0))
+    if out["whole_pour_trial_moves_per_s"] is None and chunks and not chunks[0]["traces"]:
+        out["whole_pour_trial_moves_per_s"] = rate([chunks[k] for k in clean])
     compile_s = 0.0
     for k, c in enumerate(chunks):
         if c["traces"]:
             near = [chunks[j]["seconds"] for j in (k - 1, k + 1) if 0 <= j < len(chunks) and not chunks[j]["traces"]]
             steady = float(np.mean(near)) if near else 0.0
-            compile_s += max(0.0, c["seconds"] - 2.0 * steady)
+            compile_s += max(0.0, c["seconds"] - (1.0 if k == 0 else 2.0) * steady)
     out["compile_s"] = compile_s
-    out["retraced_chunks"] = len(chunks) - len(clean)
     return out
 
 
@@ -481,13 +484,16 @@ def main(argv=None):
             c_run("before")
         hsjax_rows = []
         for batch in batches if "cli" in codes else []:
-            summary, positions, seconds, traces = run_cli(scene_path, os.path.join(work, f"cli_B{batch}"), batch)
-            timing = chunk_timing(summary)
+            summary, positions, seconds, chunks = run_cli(scene_path, os.path.join(work, f"cli_B{batch}"), batch)
+            timing = chunks_timing(chunks, batch, args.n)
+            traces = sum(c["traces"] for c in chunks)
             hsjax_rows.append(dict(code="hsjax CLI (hsjax run)", replicas=batch, passes=passes, end_to_end_s=seconds,
-                                   chunk_traces=traces, library_overlaps=summary["overlaps"], **timing))
+                                   chunk_traces=traces, chunk_seconds=chunks, library_overlaps=summary["overlaps"],
+                                   summary_cost=summary["cost"], **timing))
             beds[len(hsjax_rows) - 1] = positions
             print(f"  hsjax CLI B = {batch}: run phase {timing['trial_moves_per_s'] or float('nan'):.3g} trial moves/s, "
-                  f"loop {timing['loop_wall_s']:.1f} s, end-to-end {seconds:.1f} s, chunk traces {traces}", flush=True)
+                  f"loop {timing['loop_wall_s']:.1f} s, end-to-end {seconds:.1f} s, chunk traces {traces} "
+                  f"(compile {timing['compile_s']:.1f} s, left out of the rate)", flush=True)
         for batch in batches if "library" in codes else []:
             summary, positions, seconds, warm_s, warm_traces, chunks = run_library(scene_path, warm_path, batch)
             timing = chunks_timing(chunks, batch, args.n)

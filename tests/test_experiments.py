@@ -314,10 +314,13 @@ def test_bench_vs_c_reduced_form(tmp_path):
         assert row["overlaps"] == 0 and row["outside"] == 0
         assert row["trial_moves_per_s"] > 0 and row["ratio_to_c"] > 0
     for batch in (1, 2):
-        library = rows[("hsjax library", batch)]
-        assert library["warm_up_traces"] >= 1 and rows[("hsjax CLI", batch)]["chunk_traces"] >= 1
-        # the rate leaves out exactly the chunks that compiled, and every chunk is accounted for
-        assert library["retraced_chunks"] == sum(1 for c in library["chunk_seconds"] if c["traces"])
-        assert sum(c["sweeps"] for c in library["chunk_seconds"]) == 1000
+        library, cli = rows[("hsjax library", batch)], rows[("hsjax CLI", batch)]
+        assert library["warm_up_traces"] >= 1 and cli["chunk_seconds"][0]["traces"] == 1  # the CLI compiles first
+        for row in (library, cli):
+            # every chunk is accounted for, and the rate leaves out exactly the later ones that compiled
+            assert sum(c["sweeps"] for c in row["chunk_seconds"]) == 1000
+            assert row["retraced_chunks"] == sum(1 for c in row["chunk_seconds"][1:] if c["traces"])
+        # the CLI's chunk log is the job's own booking, which summary.json's cost sums
+        assert sum(c["seconds"] for c in cli["chunk_seconds"]) == pytest.approx(cli["summary_cost"]["wall_time_s"])
     # same seed, same result: the CLI and the library pour the same beds
     assert rows[("hsjax CLI", 2)]["bulk_packing_fraction"] == rows[("hsjax library", 2)]["bulk_packing_fraction"]
