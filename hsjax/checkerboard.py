@@ -148,7 +148,7 @@ def checkerboard_sweep_one(scene, cell_capacity: int, member_key, state: Packing
     poly = not scene.monodisperse
     radius = 0.5 * diameters.astype(dtype)
     bounds = rules.wall_bounds(scene, radius, dtype)  # (N, 3) each or None
-    contact_mono = (diameters[0] ** 2).astype(dtype)
+    contact_mono = rules.contact_squared(diameters[0].astype(dtype), dtype)
     diam_pad = jnp.concatenate([diameters.astype(dtype), jnp.zeros((1,), dtype)])
     flat0 = jnp.concatenate([state.positions, jnp.full((1, 3), jnp.nan, dtype)]).reshape(-1)
     nbrs = state.neighbours
@@ -174,7 +174,7 @@ def checkerboard_sweep_one(scene, cell_capacity: int, member_key, state: Packing
         r2 = jnp.sum(dr * dr, axis=-1)
         if poly:
             contact = 0.5 * (diameters[safe][:, None] + diam_pad[nb])
-            overlap = jnp.any(r2 < contact * contact, axis=1)
+            overlap = jnp.any(r2 < rules.contact_squared(contact, dtype), axis=1)
         else:
             overlap = jnp.any(r2 < contact_mono, axis=1)
         ok = valid & same_cell & ~overlap & active[safe]

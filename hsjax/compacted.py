@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from . import space
-from .rules import own_move_tests
+from .rules import contact_squared, own_move_tests
 
 __all__ = ["GATHER_BLOCK", "compacted_sweep"]
 
@@ -81,7 +81,7 @@ def compacted_sweep(scene, order, displacement, log_u, positions, active, neighb
     if poly:
         diam_pad = jnp.concatenate([diameters.astype(dtype), jnp.zeros((1,), dtype)])
     else:
-        contact2 = (diameters[0] ** 2).astype(dtype)
+        contact2 = contact_squared(diameters[0].astype(dtype), dtype)
 
     def close(a, b, d_a, d_b):
         """(…,) bool: centres a and b (…, 3) strictly closer than contact."""
@@ -91,7 +91,7 @@ def compacted_sweep(scene, order, displacement, log_u, positions, active, neighb
         r2 = jnp.sum(dr * dr, axis=-1)
         if poly:
             contact = 0.5 * (d_a + d_b)
-            return r2 < contact * contact
+            return r2 < contact_squared(contact, dtype)
         return r2 < contact2
 
     # 3. Neighbour tests of the survivors, one per loop step.

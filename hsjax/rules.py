@@ -8,7 +8,9 @@ when it
 * passes the Metropolis energy test under gravity, ``dU = g w_i (z' - z)`` with
   ``w_i = m_i / (m_ref d_ref)``: accepted when ``dU <= 0`` or ``dU < -T* log u`` (athermal:
   ``dU <= 0`` only), computed without division or exponentials so that ``T* = 0`` is exact;
-* overlaps no other sphere: every centre distance ``>= (d_i + d_j) / 2`` (touching allowed).
+* overlaps no other sphere: every centre distance ``>= (d_i + d_j) / 2``, tested with a margin
+  of a few rounding errors (:func:`contact_squared`) so that a configuration the kernel accepts
+  holds no overlap when its stored coordinates are checked exactly (in float64).
 
 The first two involve only the moving sphere (:func:`own_move_tests`); the third its neighbours.
 """
@@ -17,7 +19,25 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["wall_bounds", "own_move_tests"]
+__all__ = ["CONTACT_MARGIN", "contact_squared", "wall_bounds", "own_move_tests"]
+
+#: Relative margin on the squared contact distance, per float type. Accepting a pair whose
+#: computed ``fl(r^2) >= fl(sigma^2)`` guarantees only ``r / sigma - 1 >= -(16 u + (sqrt(3)/2)
+#: ulp(L) / sigma)`` in exact arithmetic of the same stored coordinates (u the unit roundoff, L the
+#: longest periodic side; the proof is in tests/test_hard_cases.py): a 16-member float32 thesis
+#: pour ended with one pair 2.4e-8 d inside contact, counted as an overlap by the float64 check.
+#: The margin, 2^-18 on r^2 in float32 (about 2e-6 d on r), covers that bound for the thesis
+#: scenes (L / sigma = 10: 1.0e-6 + 0.7e-6 on r), so their accepted pairs never overlap when
+#: checked exactly; in a box hundreds of diameters wide the ulp(L) term grows past it (the hard
+#: cases bound it). Two spheres closer than the margin count as touching and the move is refused.
+CONTACT_MARGIN = {"float32": 2.0**-18, "float64": 2.0**-44}
+
+
+def contact_squared(contact, dtype):
+    """``contact^2 (1 + margin)``: the squared distance below which two centres overlap, for a
+    kernel computing in ``dtype`` (exactly representable factor; see :data:`CONTACT_MARGIN`)."""
+    factor = 1.0 + CONTACT_MARGIN[jnp.dtype(dtype).name]
+    return contact * contact * jnp.asarray(factor, dtype)
 
 
 def wall_bounds(scene, radius, dtype):

@@ -76,7 +76,7 @@ def ensemble_core(scene, order, displacement, log_u, positions, active, neighbou
         present = jnp.concatenate([jnp.transpose(active), jnp.zeros((1, batch), bool)])  # (N + 1, B)
         diam_all = jnp.concatenate([jnp.transpose(diameters), jnp.zeros((1, batch), dtype)])
         slot_ids = jnp.arange(n + 1, dtype=jnp.int32)
-    contact2 = None if poly else (diameters[0, 0] ** 2).astype(dtype)
+    contact2 = None if poly else rules.contact_squared(diameters[0, 0].astype(dtype), dtype)
     bounds = None
     if not poly:
         bounds = rules.wall_bounds(scene, 0.5 * diameters[0, 0], dtype)
@@ -117,7 +117,7 @@ def ensemble_core(scene, order, displacement, log_u, positions, active, neighbou
             r2 = jnp.sum(dr * dr, axis=1)  # (N + 1,) + tail
             if poly:
                 contact = 0.5 * (x["d_i"][None] + diam_all)
-                close = r2 < contact * contact
+                close = r2 < rules.contact_squared(contact, dtype)
             else:
                 close = r2 < contact2
             not_self = (slot_ids != i).reshape((n + 1,) + (1,) * len(tail))
@@ -145,7 +145,7 @@ def ensemble_core(scene, order, displacement, log_u, positions, active, neighbou
                 if poly:
                     d_j = diam_flat[ids * batch + member if batch > 1 else ids]
                     contact = 0.5 * (x["d_i"][None] + d_j)
-                    overlap |= jnp.any(r2 < contact * contact, axis=0)
+                    overlap |= jnp.any(r2 < rules.contact_squared(contact, dtype), axis=0)
                 else:
                     overlap |= jnp.any(r2 < contact2, axis=0)
             return overlap

@@ -8,7 +8,7 @@ the Metropolis energy test. The kernels must reproduce it bit for bit on float64
 
 import numpy as np
 
-from hsjax import space
+from hsjax import rules, space
 from hsjax.state import default_params
 
 
@@ -46,7 +46,7 @@ def reference_sweep(scene, order, displacement, log_u, positions, active=None, p
         dr = space.minimum_image_numpy(pos - trial, box, scene.periodic)
         r2 = np.sum(dr * dr, axis=1)
         contact = 0.5 * (diam[i] + diam)
-        clash = (r2 < contact * contact) & act
+        clash = (r2 < contact * contact * (1.0 + rules.CONTACT_MARGIN["float64"])) & act
         clash[i] = False
         if clash.any():
             continue

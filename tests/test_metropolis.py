@@ -72,8 +72,14 @@ def test_touching_allowed_closer_rejected():
         return np.asarray(new[0, 1]), int(acc[0])
 
     # Sphere 0 (visited second) makes a zero move, which is always accepted: counts include it.
-    new, acc = move(-0.5)  # exactly touching: centre distance 1.0 = (d_i + d_j) / 2
-    assert acc == 2 and new[0] == 6.0
+    # float32 refuses gaps below the contact margin (rules.CONTACT_MARGIN: 2^-19 d in distance),
+    # so that an accepted pair never overlaps when its coordinates are checked exactly.
+    new, acc = move(-0.5 + 1e-5)  # a gap of 1e-5 d: accepted
+    assert acc == 2 and new[0] == np.float32(6.5) + np.float32(-0.5 + 1e-5)
+    new, acc = move(-0.5)  # exactly at contact in float32: inside the margin, refused
+    assert acc == 1 and new[0] == 6.5
+    new, acc = move(-0.5 + 1e-6)  # a gap of 1e-6 d: within the margin, refused
+    assert acc == 1 and new[0] == 6.5
     new, acc = move(-0.5 - 1e-5)
     assert acc == 1 and new[0] == 6.5
 

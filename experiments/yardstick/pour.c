@@ -425,7 +425,8 @@ int main(int argc, char **argv) {
     if (s.has_ceiling && !(s.ceiling >= s.d)) fail("--ceiling: must be >= diameter");
     s.n = (int)n;
     s.radius = 0.5 * s.d;
-    s.contact2 = s.d * s.d;
+    /* hsjax.rules.CONTACT_MARGIN["float64"]: a pair closer than (1 + 2^-45) d counts as touching */
+    s.contact2 = s.d * s.d * (1.0 + 0x1p-44);
     s.weight = 1.0 / s.d;
     for (a = 0; a < 2; a++) {
         s.periodic[a] = !walls[a];
