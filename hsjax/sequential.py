@@ -19,10 +19,8 @@ from .state import SweepParams
 __all__ = ["GATHER_BLOCK", "ensemble_core"]
 
 GATHER_BLOCK = 32
-# No early exit: a lax.cond that skips the neighbour gather of a rejected uphill move (B = 1)
-# was measured 2.7-5x *slower* per trial at N = 1000 and 16 000 (XLA:CPU copies the carried
-# position array into the conditional's operands on every step), so every trial runs the same
-# straight-line code (experiments/profile_sweep.py).
+# No early exit: XLA:CPU copies the carried position array into a conditional's operands on every
+# step, so every trial runs the same straight-line code (the measurements: docs/speed.md).
 
 
 
@@ -127,8 +125,7 @@ def ensemble_core(scene, order, displacement, log_u, positions, active, neighbou
             if all_pairs:
                 return overlaps_all_pairs(trial)
             # Neighbours in blocks of at most GATHER_BLOCK: XLA:CPU's gather fusion is several
-            # times slower per element beyond about 100 gathered elements (measured: 0.62 ms per
-            # 1000 trials at K = 32, 2.3 ms at K = 40).
+            # times slower per element beyond about 100 gathered elements.
             overlap = jnp.zeros(tail, bool)
             flat_1d = flat.reshape(-1)
             for lo_k in range(0, num_neighbours, GATHER_BLOCK):
