@@ -63,17 +63,20 @@ def ensemble_for(n: int):
     return run.make_ensemble(thesis_scene(), np.stack([bed] * BATCH), seed=3)
 
 
-def per_sweep_us(ens, sweeps, repeats, draw_block):
-    """Median microseconds per sweep of one chunk of ``sweeps`` sweeps, drawing the random numbers
-    of ``draw_block`` sweeps at once."""
+def per_sweep_us(ens, sweeps, repeats, draw_blocks):
+    """Median microseconds per sweep of one chunk of ``sweeps`` sweeps for each of
+    ``draw_blocks`` (the sweeps whose random numbers are drawn at once), timed in interleaved
+    rounds (the load drifts)."""
     table = run.member_table(ens, sweeps)
-    jax.block_until_ready(run.run_chunk(ens, table, draw_block=draw_block))
-    times = []
+    for block in draw_blocks:
+        jax.block_until_ready(run.run_chunk(ens, table, draw_block=block))
+    times = {block: [] for block in draw_blocks}
     for _ in range(repeats):
-        tick = time.perf_counter()
-        jax.block_until_ready(run.run_chunk(ens, table, draw_block=draw_block))
-        times.append(time.perf_counter() - tick)
-    return statistics.median(times) / sweeps * 1e6
+        for block in draw_blocks:
+            tick = time.perf_counter()
+            jax.block_until_ready(run.run_chunk(ens, table, draw_block=block))
+            times[block].append(time.perf_counter() - tick)
+    return [statistics.median(times[block]) / sweeps * 1e6 for block in draw_blocks]
 
 
 def old_sample(ens, sweeps, every):
@@ -133,10 +136,9 @@ def main(argv=None):
     rows = []
     for n in (1, 2, 64, 1000):
         ens = ensemble_for(n)
-        sweeps = int({1: 20_000, 2: 20_000, 64: 1000, 1000: 100}[n] * max(scale, 0.5))
+        sweeps = int({1: 20_000, 2: 20_000, 64: 2000, 1000: 400}[n] * max(scale, 0.5))
         block = run.random_block(ens.scene, ens.size, 10**9)  # what a long chunk draws at once
-        old = per_sweep_us(ens, sweeps, repeats, draw_block=1)
-        new = per_sweep_us(ens, sweeps, repeats, draw_block=block)
+        old, new = per_sweep_us(ens, sweeps, repeats, (1, block))
         kernel = "all pairs" if ens.spec.capacity == 0 else f"K = {ens.spec.capacity}"
         print(f"{n:>5} {kernel:>9} {sweeps:>7} {old:>14.1f} {new:>12.1f} {old / new:>6.2f}", flush=True)
         rows.append(dict(n=n, kernel=kernel, sweeps=sweeps, draw_in_sweep_us=old, drawn_ahead_us=new,
@@ -146,12 +148,17 @@ def main(argv=None):
     print("\n2. bar (a): settled 50-sphere bed, B = 4, protocols.sample every 5 vs every 500")
     bed = settled_bed()
     sweeps = int(20_000 * scale)
-    seconds = {every: timed(lambda every=every: protocols.sample(bed, sweeps, every=every), repeats)
-               for every in (500, 5)}
-    ratio = seconds[5] / seconds[500]
-    print(f"{sweeps} sweeps: every 500 {seconds[500]:.3f} s, every 5 {seconds[5]:.3f} s; "
-          f"ratio {ratio:.3f} (bar <= 1.3: {'met' if ratio <= 1.3 else 'NOT met'})", flush=True)
-    out["bar_a"] = dict(sweeps=sweeps, every_500_s=seconds[500], every_5_s=seconds[5], ratio=ratio)
+    # interleaved: each round times every 500 and every 5 side by side (the load drifts)
+    rounds = [[timed(lambda every=every: protocols.sample(bed, sweeps, every=every), 1) for every in (500, 5)]
+              for _ in range(repeats)]
+    ratios = [five / five_hundred for five_hundred, five in rounds]
+    ratio = statistics.median(ratios)
+    seconds = {500: statistics.median(r[0] for r in rounds), 5: statistics.median(r[1] for r in rounds)}
+    print(f"{sweeps} sweeps: every 500 {seconds[500]:.3f} s, every 5 {seconds[5]:.3f} s (medians of {repeats} "
+          f"interleaved rounds); ratio {ratio:.3f} (rounds {min(ratios):.3f}-{max(ratios):.3f}; bar <= 1.3: "
+          f"{'met' if ratio <= 1.3 else 'NOT met'})", flush=True)
+    out["bar_a"] = dict(sweeps=sweeps, every_500_s=seconds[500], every_5_s=seconds[5], ratio=ratio,
+                        round_ratios=ratios)
 
     print("\n3. bar (b): one sphere under gravity, 4 replicas, protocols.sample (trial moves / s)")
     one = barometric(1)

@@ -337,9 +337,9 @@ class Monitor(NamedTuple):
 # (members x spheres x sweeps; 1 MB per float32 array). Drawn in the sweep, the handful of numbers
 # a small system needs cost more than its sweep (a threefry call and its fold_ins per sweep, for
 # any size); drawn vectorised over a block they cost next to nothing: the sweep of one sphere x 4
-# members is about 8x cheaper, of 64 x 4 about 3x (experiments/bench_sampling.py). Drawing ahead
-# about doubles the chunk's compile time, so only chunks of at least RANDOM_AHEAD_MIN_TRIALS trial
-# moves do it (the sampling chunks of hsjax.protocols.sample are sized above it).
+# members is about 4x cheaper, of 64 x 4 about 2x (docs/speed.md). Drawing ahead about doubles
+# the chunk's compile time, so only chunks of at least RANDOM_AHEAD_MIN_TRIALS trial moves do it
+# (the sampling chunks of hsjax.protocols.sample are sized above it).
 RANDOM_BLOCK_TRIALS = 1 << 16
 RANDOM_AHEAD_MIN_TRIALS = 1 << 16
 
