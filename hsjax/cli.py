@@ -242,11 +242,12 @@ def build_parser() -> argparse.ArgumentParser:
     scan.add_argument("--dtype", choices=("float32", "float64"), default="float32")
     scan.add_argument("--layout", choices=("auto", "padded", "grouped"), default="auto",
                       help="padded: one ensemble, every member padded to the largest N; grouped: one "
-                      "ensemble per system, the systems in turn, each split over the cores (with --workers: "
-                      "side by side in threads); auto (default): grouped on a CPU, padded on an accelerator")
+                      "ensemble per system, the systems in turn, each split over the cores when --replicas fills "
+                      "them (else, or with --workers, side by side in threads); auto (default): grouped on a "
+                      "CPU, padded on an accelerator")
     scan.add_argument("--workers", type=_count("--workers"), default=None,
                       help="grouped layout: jobs run at once in threads, each on one core (default: no "
-                      "threads, each system split over the --cores devices)")
+                      "threads, each system split over the --cores devices, when --replicas fills them)")
     _add_pour_args(scan, max_sweeps=SCAN_MAX_SWEEPS)
     _add_outputs(scan)
 

@@ -185,7 +185,8 @@ class ScanSpec:
             per system, side by side in threads) or ``"auto"`` (grouped on a CPU, padded on an
             accelerator).
         workers: threads of the grouped layout, each job on one device (None: with several devices
-            the systems in turn, each split over them; with one, one thread per CPU core).
+            and at least as many replicas, the systems in turn, each split over the devices;
+            otherwise one thread per CPU core).
         max_move_fraction: each system's delta / d, in (0, 0.5].
     """
 

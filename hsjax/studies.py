@@ -8,12 +8,14 @@ runs in one call, in one of two layouts (``layout=``):
 * ``"grouped"``: one ensemble per system, its replicas batched, no padding; each on its own
   compiled program, and their outputs are merged into one summary and one ``final.*`` set. How
   the systems share the cores: with several local devices (the ``hsjax`` command makes one per
-  core, :func:`hsjax.use_cores`) and no ``workers``, the systems run one after the other, each
-  system's replicas split over the devices by the job runner (:mod:`hsjax.parallel`: R = 3 on 2
-  devices runs 2 + 2 slots, one a duplicate). With one device, or with ``workers`` given, the
-  jobs run side by side in host threads (:func:`hsjax.jobs.run_side_by_side`; default one thread
-  per CPU core, each job on one device), a system holding more than one worker's share of the
-  moves split into replica blocks (:func:`plan_jobs`). Both give the same bits.
+  core, :func:`hsjax.use_cores`), at least as many replicas per system as devices and no
+  ``workers``, the systems run one after the other, each system's replicas split over the
+  devices by the job runner (:mod:`hsjax.parallel`: R = 3 on 2 devices runs 2 + 2 slots, one a
+  duplicate). Otherwise (one device, fewer replicas than devices, or ``workers`` given) the jobs
+  run side by side in host threads (:func:`hsjax.jobs.run_side_by_side`; default one thread per
+  CPU core, each job on one device), a system holding more than one worker's share of the moves
+  split into replica blocks (:func:`plan_jobs`): one replica per system on two cores still keeps
+  both busy. Both give the same bits.
 * ``"auto"`` (default): grouped on a CPU backend, padded on an accelerator.
 
 Why two: a CPU executes every slot of a padded sweep. With the thesis's sizes (65 % of the
@@ -92,6 +94,7 @@ __all__ = [
     "size_scan",
     "resume_size_scan",
     "plan_jobs",
+    "grouped_workers",
     "ScanJob",
     "SizeScanResult",
     "schedule_sweep",
@@ -395,8 +398,8 @@ def size_scan(systems=THESIS_SIZES, box=(3.0, 3.0, 5.0), *, replicas: int = 3, s
         layout: ``"auto"`` (default), ``"padded"`` or ``"grouped"``.
         workers: grouped layout: jobs run at once in host threads, each on one device (at most
             the number of jobs; 1 runs them in turn in the calling thread, unsplit). Default: with
-            several local devices, the systems in turn, each split over the devices; with one,
-            one thread per CPU core.
+            several local devices and at least as many replicas, the systems in turn, each split
+            over the devices; otherwise one thread per CPU core.
         overwrite: remove another run's files from ``out_dir`` first (else such a folder is
             refused).
 
@@ -482,6 +485,20 @@ def plan_jobs(systems, replicas: int, workers: int) -> list:
     return plan
 
 
+def grouped_workers(workers: Optional[int], replicas: int, device_count: int):
+    """``(threads, devices per job)`` of a grouped scan (``devices`` None: all local devices).
+
+    Given ``workers``: that many threads, each job on one device. Otherwise, with several devices
+    and every system's replicas enough to fill them (``1 < device_count <= replicas``): one
+    thread, the systems in turn, each split over every device; else one thread per CPU core.
+    """
+    if workers is not None:
+        return int(workers), 1
+    if 1 < device_count <= replicas:
+        return 1, None
+    return os.cpu_count() or 1, 1
+
+
 def _grouped_recipe(systems, settings, specs, plan):
     from .config import to_plain
 
@@ -501,12 +518,7 @@ def _grouped_scan(systems, settings, specs, *, out_dir, progress, checkpoint_eve
 
     from . import outputs
 
-    devices = None  # each job split over every local device (one device: nothing to split)
-    if workers is None:
-        # several devices (one per core): the systems in turn, each sharded; else host threads
-        workers = 1 if jax.local_device_count() > 1 else (os.cpu_count() or 1)
-    else:
-        devices = 1  # threads: each job on one device, as many at once as workers
+    workers, devices = grouped_workers(workers, settings["replicas"], jax.local_device_count())
     if plan is None:
         plan = plan_jobs(systems, settings["replicas"], workers)
     recipe = _grouped_recipe(systems, settings, specs, plan)

@@ -111,6 +111,15 @@ def test_two_devices_run_the_systems_in_turn_bit_identically(grouped, tmp_path):
         assert np.array_equal(a["positions"], b["positions"]) and np.array_equal(a["active"], b["active"])
 
 
+def test_grouped_workers_use_devices_only_where_the_replicas_fill_them():
+    threads = os.cpu_count() or 1
+    assert studies.grouped_workers(None, 3, 2) == (1, None)  # the systems in turn, split over both
+    assert studies.grouped_workers(None, 2, 2) == (1, None)
+    assert studies.grouped_workers(None, 1, 2) == (threads, 1)  # one replica: threads keep both cores busy
+    assert studies.grouped_workers(None, 3, 1) == (threads, 1)  # one device: threads, as before
+    assert studies.grouped_workers(2, 3, 2) == (2, 1)  # workers given: threads, each job on one device
+
+
 def test_plan_jobs_balances_the_thesis_scan():
     plan = studies.plan_jobs(studies.THESIS_SIZES, 3, 2)
     assert plan == [(0, [0, 1, 2]), (1, [0, 1, 2]), (2, [0, 1, 2]), (3, [0, 1, 2]), (4, [0, 1]), (4, [2])]
