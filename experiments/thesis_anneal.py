@@ -37,7 +37,9 @@ from __future__ import annotations
 
 import math
 import time
+from pathlib import Path
 
+import anneal_search
 import numpy as np
 import thesis_common as tc
 
@@ -56,6 +58,77 @@ def parser():
     p.add_argument("--scale", type=float, default=None, help="multiplies every stage length")
     p.add_argument("--no-control", action="store_true", help="skip the non-commensurate control box")
     return p
+
+
+#: The thesis's sample centre height of its analysis programs, 2.5 d above the floor [d].
+SAMPLE_CENTRE_D = 2.5
+
+
+def measure_variants(positions, diameters, box, periodic) -> dict:
+    """Every reading of "the packing density" of beds ``positions`` (B, N, 3) the thesis might
+    have meant, each with the Steinhardt q6 (12 nearest neighbours) of the spheres in the same
+    region, so that a value near the thesis's 0.618 can be told apart from a partly crystalline
+    bed.
+
+    Variants: ``whole_bed`` (solid below the bed top), ``core_1d`` / ``core_0.5d`` (1 d or 0.5 d
+    above the floor to as far below the top), ``bulk`` (3 d / 2 d margins; only where they fit),
+    ``plane_growth`` (mean of the cumulative fractions at the thesis's heights 0.5 ... 2.9 in below
+    the top), ``spherical_thesis_{2,3,4}d`` (the thesis's uncorrected spherical growth, mean over
+    radii), ``spherical_corrected`` and ``voronoi_region`` / ``voronoi_local`` (cells inside the
+    core). Values are mean / spread over the beds.
+    """
+    pos = np.asarray(positions, np.float64)
+    batch, n = pos.shape[:2]
+    diam = np.broadcast_to(np.asarray(diameters, np.float64), (batch, n))
+    act = np.ones((batch, n), bool)
+    args = (pos, diam, box, periodic, act)
+    d = float(diam.mean())
+    phi_bed, tops = tc.bed_packing_fraction(*args)
+
+    def ranges(lo, hi_margin):
+        return np.stack([np.full(batch, lo), tops - hi_margin], axis=1)
+
+    def q6_in(z_range):
+        res = tc._try(tc.an.steinhardt_order, *args, degrees=(6,), z_range=z_range)
+        return (np.full(batch, np.nan), np.full(batch, np.nan)) if res is None else (
+            np.asarray(res.local_mean)[:, 0], np.asarray(res.global_order)[:, 0])
+
+    def region_fraction(z_range):
+        res = tc._try(tc.an.bulk_packing_fraction, *args, z_range=z_range)
+        return np.full(batch, np.nan) if res is None else np.asarray(res.packing_fraction, np.float64)
+
+    rows = {}
+    whole = ranges(0.0, 0.0)
+    rows["whole_bed"] = (phi_bed, *q6_in(whole))
+    for label, margin in (("core_1d", 1.0), ("core_0.5d", 0.5)):
+        z = ranges(margin * d, margin * d)
+        rows[label] = (region_fraction(z), *q6_in(z))
+    bulk = ranges(3.0 * d, 2.0 * d)
+    fits = bulk[:, 1] - bulk[:, 0] >= d
+    rows["bulk"] = (np.where(fits, region_fraction(np.where(fits[:, None], bulk, whole)), np.nan), *q6_in(
+        np.where(fits[:, None], bulk, whole)))
+    plane = np.full(batch, np.nan)
+    for b in range(batch):
+        heights = tc.THESIS_PLANE_HEIGHTS[tc.THESIS_PLANE_HEIGHTS <= tops[b]]
+        if len(heights):
+            plane[b] = float(np.mean(tc.an.cumulative_packing_fraction(pos[b], diam[b], box, heights, periodic)))
+    rows["plane_growth"] = (plane, *q6_in(whole))
+    centre_z = ranges(max(0.0, SAMPLE_CENTRE_D - 1.5) * d, 0.0)
+    for w in (2.0, 3.0, 4.0):
+        g = tc._try(tc.an.spherical_growth_packing_fraction, *args, mode="thesis", centre_half_width=w,
+                    sample_centre=np.array([box[0] / 2, box[1] / 2, SAMPLE_CENTRE_D * d]))
+        rows[f"spherical_thesis_{int(w)}d"] = (np.full(batch, np.nan) if g is None else np.asarray(g.mean),
+                                              *q6_in(centre_z))
+    g = tc._try(tc.an.spherical_growth_packing_fraction, *args, mode="corrected")
+    rows["spherical_corrected"] = (np.full(batch, np.nan) if g is None else np.asarray(g.mean), *q6_in(whole))
+    core = ranges(1.0 * d, 1.0 * d)
+    cells = tc._try(tc.an.voronoi_cells, *args, z_range=core)
+    if cells is not None:
+        rows["voronoi_region"] = (np.asarray(cells.region_packing_fraction), *q6_in(core))
+        rows["voronoi_local"] = (np.asarray(cells.mean_local_packing_fraction), *q6_in(core))
+    return {name: {"phi": tc.spread(v), "q6_local": tc.spread(q), "Q6_global": tc.spread(g6),
+                   "phi_per_bed": v, "q6_per_bed": q}
+            for name, (v, q, g6) in rows.items()}
 
 
 def anneal_box(label, n, floor, s, seed, out):
@@ -103,9 +176,14 @@ def anneal_box(label, n, floor, s, seed, out):
                            "annealed": tc.spread(phi[:r]), "not_annealed": tc.spread(phi[r:]),
                            "core_annealed": tc.spread(core[:r]), "core_not_annealed": tc.spread(core[r:]),
                            "bed_top_annealed": tc.spread(tops[:r])})
+    np.savez(Path(out) / f"anneal_{label}_stages.npz", marks=np.asarray(marks),
+             **{f"positions_{m}": recorded[m] for m in marks})
     t = time.perf_counter()
     final = {"annealed": tc.thesis_tables(pos[:r], diam, box, scene.periodic, spherical=False),
              "not_annealed": tc.thesis_tables(pos[r:], diam, box, scene.periodic, spherical=False)}
+    variants = {f"{key}_{mark}": measure_variants(recorded[mark][sl], diam, box, scene.periodic)
+                for mark in sorted({total, compare})
+                for key, sl in (("annealed", slice(0, r)), ("not_annealed", slice(r, 2 * r)))}
     profiles = {}
     for key, sl in (("annealed", slice(0, r)), ("not_annealed", slice(r, 2 * r))):
         prof = tc.an.packing_fraction_profile(
@@ -113,7 +191,7 @@ def anneal_box(label, n, floor, s, seed, out):
         profiles[key] = {"z_over_d": prof.centres / D, "phi": np.nanmean(prof.packing_fraction, axis=0)}
     return {"label": label, "n": n, "floor": floor, "floor_over_d": floor / D, "passes": total,
                 "stage_ends": stage_ends, "comparison_passes": compare, "stages": stages, "final": final,
-                "profiles": profiles, "run_folder": str(folder),
+                "profiles": profiles, "variants": variants, "run_folder": str(folder),
                 "wall_time_s": {"anneal_s": wall, "analysis_s": time.perf_counter() - t}}
 
 
@@ -129,6 +207,18 @@ def main(argv=None) -> dict:
     timer = tc.Timer()
     boxes = BOXES[:1] if args.no_control else BOXES
     out = [anneal_box(label, n, floor, s, args.seed, args.out) for label, n, floor in boxes]
+    crystals = anneal_search.crystal_q6()
+    for b in out:
+        # the crystallinity threshold of anneal_search.py: halfway from the box's random reference
+        # (its not-annealed beds, whole bed, at the end) to perfect hcp
+        ref = b["variants"][f"not_annealed_{b['passes']}"]["whole_bed"]["q6_local"]["mean"]
+        threshold = anneal_search.q6_threshold(ref, crystals["hcp"])
+        b["crystallinity"] = {"q6_fcc": crystals["fcc"], "q6_hcp": crystals["hcp"], "q6_reference": ref,
+                              "threshold": threshold}
+        for variant in b["variants"].values():
+            for row in variant.values():
+                q = row["q6_local"]["mean"]
+                row["crystalline"] = None if q is None else bool(q >= threshold)
     payload = {"study": "thesis_anneal", "form": tc.form_label(args.reduced, s, REDUCED, FULL), "settings": s,
                    "seed": args.seed, "diameter": D, "boxes": out,
                    "wall_time_s": dict(total=timer.total(), **{b["label"]: b["wall_time_s"] for b in out},
@@ -145,4 +235,5 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    tc.use_every_core()
     main()

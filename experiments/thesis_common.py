@@ -49,6 +49,16 @@ THESIS_GCODE_ROWS = np.round(np.arange(1.1, 5.31, 0.2), 1)
 
 
 # ----------------------------------------------------------------------------- command line
+def use_every_core() -> int:
+    """One JAX CPU device per usable core (``HSJAX_CORES=N`` chooses another count), as the
+    ``hsjax`` command does, so an ensemble's members split over the cores. Called by each script's
+    ``__main__`` block before any JAX work; a test calling ``main()`` keeps its own device count."""
+    from hsjax import devices
+
+    raw = os.environ.get(devices.CORES_VARIABLE)
+    return devices.use_cores(int(raw) if raw else None)
+
+
 def base_parser(description: str) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=description,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)

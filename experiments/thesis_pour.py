@@ -172,4 +172,5 @@ def write_results(out, scene, pos, passes, converged, times, timer, s, *, form, 
 
 
 if __name__ == "__main__":
+    tc.use_every_core()
     main()

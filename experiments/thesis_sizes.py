@@ -136,4 +136,5 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    tc.use_every_core()
     main()
