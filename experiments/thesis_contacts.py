@@ -17,7 +17,8 @@ The pour is a library run (:func:`hsjax.jobs.execute`: random insertion, member 
 ``<out>/runs/thesis_contacts`` (checkpointed every ``--checkpoint-every`` passes; ``hsjax
 analyze`` reads it). The records are taken between chunks (chunk ``--chunk`` passes, so the
 checkpoints are rounded to multiples of it) and rewritten to ``thesis_contacts.json`` after each
-one, so an interrupted run keeps every record it made. At the end the full thesis tables of
+one, so an interrupted run keeps every record it made; the beds of each record point are saved
+as ``beds_<passes>.npz``. At the end the full thesis tables of
 ``thesis_pour.py`` are computed on the final beds.
 
 Three causes of a slower closure than the thesis's can be separated:
@@ -69,6 +70,8 @@ def parser():
     p.add_argument("--max-passes", type=int, default=None, help="passes of the pour (no plateau stop)")
     p.add_argument("--checkpoints", type=int, default=None, help="log-spaced record points (>= 2)")
     p.add_argument("--first", type=int, default=None, help="first record point [passes]")
+    p.add_argument("--extra-points", default="", metavar="P1,P2,...",
+                   help="more record points [passes] (e.g. 400000 to read a size-study row off the same run)")
     p.add_argument("--chunk", type=int, default=500, help="passes per jitted chunk (records fall on multiples)")
     p.add_argument("--checkpoint-every", type=int, default=20_000, help="run-folder checkpoint interval [passes]")
     p.add_argument("--order", choices=ORDERS, default="random",
@@ -95,6 +98,13 @@ def settings(args) -> dict:
         raise SystemExit(f"floor: expected a floor side > 0.6 in (2 d), got {args.floor!r}")
     if s["first"] > s["max_passes"]:
         raise SystemExit(f"first: expected at most --max-passes ({s['max_passes']}), got {s['first']}")
+    try:
+        extra = sorted({int(v) for v in str(args.extra_points).split(",") if v.strip()})
+    except ValueError:
+        raise SystemExit(f"extra-points: expected comma-separated integers, got {args.extra_points!r}") from None
+    if any(not 1 <= v <= s["max_passes"] for v in extra):
+        raise SystemExit(f"extra-points: expected pass counts in [1, {s['max_passes']}], got {args.extra_points!r}")
+    s.update(extra_points=extra)
     s.update(chunk=int(args.chunk), order=args.order, dtype="float64" if args.float64 else "float32",
              checkpoint_every=int(args.checkpoint_every))
     return s
@@ -104,7 +114,8 @@ def record_points(first: int, last: int, count: int, chunk: int) -> list:
     """Log-spaced pass counts from ``first`` to ``last``, rounded up to multiples of ``chunk``
     (the records are taken between chunks); ``last`` itself is always included."""
     raw = np.geomspace(first, last, count)
-    points = sorted({min(int(np.ceil(v / chunk)) * chunk, last) for v in raw} | {last})
+    # (the small slack keeps a point that geomspace lands a rounding error above a multiple on it)
+    points = sorted({min(int(np.ceil(v / chunk - 1e-9)) * chunk, last) for v in raw} | {last})
     return points
 
 
@@ -202,7 +213,8 @@ def main(argv=None) -> dict:
     scene = thesis_scene(n=int(args.n), box=(float(args.floor), float(args.floor), 5.0), dtype=s["dtype"])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    points = record_points(s["first"], s["max_passes"], s["checkpoints"], s["chunk"])
+    points = sorted(set(record_points(s["first"], s["max_passes"], s["checkpoints"], s["chunk"]))
+                    | {min(int(np.ceil(v / s["chunk"])) * s["chunk"], s["max_passes"]) for v in s["extra_points"]})
     diam = np.asarray(scene.diameters, np.float64)
     box = np.asarray(scene.box, np.float64)
     records, pending = [], list(points)
@@ -225,6 +237,9 @@ def main(argv=None) -> dict:
             while pending and job.done >= pending[0]:
                 pending.pop(0)
             pos = np.asarray(job.ens.state.positions, np.float64)
+            # the beds themselves, for any later analysis (git-ignored arrays)
+            np.savez(out / f"beds_{int(job.done)}.npz", positions=pos, diameters=diam, box=box,
+                     periodic=np.asarray(scene.periodic), passes=int(job.done))
             records.append({"passes": int(job.done), "wall_s": time.perf_counter() - started,
                             "replicas": closure_metrics(pos, diam, box, scene.periodic)})
             last = records[-1]["replicas"]

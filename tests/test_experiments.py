@@ -45,6 +45,7 @@ import bench_vs_c  # noqa: E402
 import make_report  # noqa: E402
 import thesis_anneal  # noqa: E402
 import thesis_common as tc  # noqa: E402
+import thesis_contacts  # noqa: E402
 import thesis_pour  # noqa: E402
 import thesis_shake  # noqa: E402
 import thesis_sizes  # noqa: E402
@@ -205,6 +206,17 @@ def test_anneal_study(tmp_path):
             for rep in box["final"][group]["replicas"]:
                 assert rep["checks"]["overlapping_pairs"] == 0
                 assert 0.0 <= rep["order"]["q6_local"] <= 1.0
+        # every density reading carries its region's q6 and the verdict against the threshold
+        crystal = box["crystallinity"]
+        assert crystal["q6_reference"] < crystal["threshold"] < crystal["q6_hcp"] < crystal["q6_fcc"]
+        final = box["variants"][f"annealed_{box['passes']}"]
+        assert {"whole_bed", "core_1d", "plane_growth", "voronoi_region"} <= set(final)
+        for name, row in final.items():
+            if row["phi"]["mean"] is not None:
+                assert 0.0 < row["phi"]["mean"] < 0.7405, name
+                assert row["crystalline"] == (row["q6_local"]["mean"] >= crystal["threshold"])
+        # the core leaves out the loose floor layer and surface: denser than the whole bed
+        assert final["core_1d"]["phi"]["mean"] > final["whole_bed"]["phi"]["mean"]
 
 
 @pytest.mark.slow
@@ -218,6 +230,86 @@ def test_size_study(tmp_path):
         assert row["overlapping_pairs"]["max"] == 0
         assert PHI_RANGE[0] - 0.05 <= row["bed_packing_fraction"]["mean"] <= PHI_RANGE[1]
         assert len(row["replicas"]) == 2
+
+
+# ----------------------------------------------------------------------------- contact closure
+def test_fixed_last_order_is_the_thesis_order():
+    import jax
+
+    from hsjax import rng as rng_lib
+    from hsjax.scene import thesis_scene
+
+    scene = thesis_scene(n=50, box=(1.5, 1.5, 5.0))
+    key = rng_lib.ensemble_keys(4, 1)[0]
+    heads = []
+    for sweep in range(6):
+        order = np.asarray(thesis_contacts.fixed_last_order(scene, key, jax.numpy.int32(sweep)))
+        assert sorted(order.tolist()) == list(range(50)) and order[-1] == 49
+        heads.append(order[:-1])
+    # the other labels are freshly shuffled every pass
+    assert len({tuple(h) for h in heads}) == 6
+    assert len({int(h[0]) for h in heads}) > 1
+    assert thesis_contacts.record_points(500, 415_000, 16, 500)[-1] == 415_000
+    assert thesis_contacts.record_points(100, 800, 4, 100) == [100, 200, 400, 800]
+
+
+def test_fixed_last_order_reaches_the_pour_kernel(tmp_path, monkeypatch, x64):
+    """The experiment's order replaces the library's in every kernel of a pour: a pour run by the
+    job runner under it equals, bit for bit, the float64 reference sweep fed the same order."""
+    import jax
+    from reference_sweep import reference_sweep
+
+    from hsjax import draws, jobs, outputs
+    from hsjax import rng as rng_lib
+    from hsjax.config import InitSpec, ProtocolSpec, RunSpec
+    from hsjax.scene import thesis_scene
+
+    scene = thesis_scene(n=30, box=(1.2, 1.2, 5.0), dtype="float64")
+    pour = ProtocolSpec("pour", {"criterion": "passes", "max_sweeps": 4, "chunk": 4})
+
+    def poured(name):
+        spec = RunSpec(scene=scene, init=InitSpec("random", {}), protocols=[pour], seed=2, replicas=1)
+        jobs.execute(spec, str(tmp_path / name), progress=False)
+        return np.asarray(outputs.read_final(tmp_path / name / "final.npz")["positions"][0], np.float64)
+
+    jax.clear_caches()  # compiled chunks hold the order they were traced with
+    try:
+        random_order = poured("random")
+        monkeypatch.setattr(draws, "visiting_order", thesis_contacts.fixed_last_order)
+        jax.clear_caches()
+        fixed_last = poured("fixed_last")
+        order_key, member_keys, init_keys = rng_lib.ensemble_keys(2, 1)
+        ref = jobs.initial_positions(scene, InitSpec("random", {}), init_keys[0])
+        for sweep in range(4):
+            order, disp, log_u = draws.sweep_randomness(scene, order_key, member_keys[0], jax.numpy.int32(sweep),
+                                                        scene.max_move)
+            assert int(order[-1]) == 29
+            ref, _ = reference_sweep(scene, np.asarray(order), np.asarray(disp), np.asarray(log_u), ref)
+    finally:
+        monkeypatch.undo()
+        jax.clear_caches()
+    assert np.array_equal(fixed_last, ref)
+    assert not np.array_equal(fixed_last, random_order)
+
+
+@pytest.mark.slow
+def test_contact_closure_study(tmp_path):
+    out = tmp_path / "contacts"
+    payload = thesis_contacts.main(["--n", "60", "--floor", "1.2", "--replicas", "2", "--max-passes", "800",
+                                    "--first", "100", "--checkpoints", "4", "--chunk", "100", "--out", str(out)])
+    data = json.loads((out / "thesis_contacts.json").read_text())
+    assert [r["passes"] for r in data["records"]] == [100, 200, 400, 800] == payload["record_points"]
+    assert (out / "runs" / "thesis_contacts" / "final.npz").is_file()
+    assert data["overlaps_float64"] == [0, 0]
+    for rec in data["records"]:
+        for rep in rec["replicas"]:
+            assert rep["min_gap"] >= 0.0 and rep["median_gap"] > 0.0
+            z = [rep["z"][t] for t in ("1.01", "1.05", "1.1")]
+            assert z[0] <= z[1] <= z[2]
+    # the bed settles: its mean height falls from the first record to the last
+    first, last = data["records"][0]["replicas"], data["records"][-1]["replicas"]
+    assert np.mean([r["mean_height_over_d"] for r in last]) < np.mean([r["mean_height_over_d"] for r in first])
+    assert data["slope"]["all"]["points"] == 4
 
 
 # ----------------------------------------------------------------------------- the C yardstick
