@@ -75,6 +75,26 @@ def pour_protocol(s: dict, criterion: str) -> dict:
             "max_sweeps": int(s["max_sweeps"])}
 
 
+def system_row(n: int, d: float, positions, diameters, box, passes) -> dict:
+    """The size table's row of one system: its beds ``positions`` (B, n, 3) analysed on their
+    own spheres (no padding slots) by :func:`thesis_common.thesis_tables`, beside the thesis's
+    values; ``passes`` (B,) the passes each bed ran."""
+    tables = tc.thesis_tables(positions, diameters, box, (True, True, False), spherical=False, voronoi=False)
+    sm = tables["summary"]
+    ref = THESIS.get(n, (None, None))
+    return {"n": n, "diameter": d, "floor_over_d": float(box[0]) / d, "passes": np.asarray(passes),
+            "thesis_phi": ref[0], "thesis_mean_height": ref[1],
+            "bulk_packing_fraction": sm.get("bulk_packing_fraction"),
+            "bed_packing_fraction": sm["bed_packing_fraction"],
+            "plane_growth_mean": sm.get("plane_growth/mean"),
+            "coordination_1_05": sm["coordination/1.05/mean"],
+            "mean_height": sm["mean_height"], "bed_top_over_d": tc.spread(
+                [r["bed_top_over_d"] for r in tables["replicas"]]),
+            "q6_local": sm["order/q6_local"], "min_gap": sm["checks/min_gap"],
+            "overlapping_pairs": sm["checks/overlapping_pairs"],
+            "replicas": tables["replicas"]}
+
+
 def main(argv=None) -> dict:
     args = parser().parse_args(argv)
     s = dict(REDUCED if args.reduced else FULL)
@@ -95,25 +115,9 @@ def main(argv=None) -> dict:
     pours = [p for p in result.summary["protocols"] if p["kind"] == "pour"]
     passes = np.asarray(pours[-1]["passes"]) if pours else np.full(len(result.members), -1)
     t = time.perf_counter()
-    rows = []
-    for k, (n, d) in enumerate(result.systems):
-        sel = result.system_members(k)
-        # analyse each system on its own spheres (no padding slots, whatever the layout)
-        tables = tc.thesis_tables(result.final_positions(k), result.final_diameters(k), box,
-                                  (True, True, False), spherical=False, voronoi=False)
-        sm = tables["summary"]
-        ref = THESIS.get(n, (None, None))
-        rows.append({"n": n, "diameter": d, "floor_over_d": 3.0 / d, "passes": passes[sel],
-                         "thesis_phi": ref[0], "thesis_mean_height": ref[1],
-                         "bulk_packing_fraction": sm.get("bulk_packing_fraction"),
-                         "bed_packing_fraction": sm["bed_packing_fraction"],
-                         "plane_growth_mean": sm.get("plane_growth/mean"),
-                         "coordination_1_05": sm["coordination/1.05/mean"],
-                         "mean_height": sm["mean_height"], "bed_top_over_d": tc.spread(
-                             [r["bed_top_over_d"] for r in tables["replicas"]]),
-                         "q6_local": sm["order/q6_local"], "min_gap": sm["checks/min_gap"],
-                         "overlapping_pairs": sm["checks/overlapping_pairs"],
-                         "replicas": tables["replicas"]})
+    rows = [system_row(n, d, result.final_positions(k), result.final_diameters(k), box,
+                       passes[result.system_members(k)])
+            for k, (n, d) in enumerate(result.systems)]
     analysis_s = time.perf_counter() - t
     payload = {"study": "thesis_sizes", "form": tc.form_label(args.reduced, s, REDUCED, FULL),
                "settings": dict(s, layout=result.layout, criterion=args.criterion),
