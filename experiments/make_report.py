@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -359,7 +360,8 @@ def _pour_shake(pour, shake, tag=""):
     return L
 
 
-def report(data, made, fig_dir: Path, report_path: Path, results: Path, rebuilt: str, longers=()) -> str:
+def report(data, made, fig_dir: Path, report_path: Path, results: Path, rebuilt: str, longers=(),
+           long_dir: Path | None = None) -> str:
     rel = lambda p: Path(p).resolve().relative_to(report_path.parent.resolve()).as_posix()
     L = ["# hsjax against Park (1990): the thesis reproduced side by side", "",
          f"Rebuilt with `{rebuilt}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}. "
@@ -506,6 +508,12 @@ def report(data, made, fig_dir: Path, report_path: Path, results: Path, rebuilt:
         if "sizes" in made:
             L += [f"![sizes]({rel(made['sizes'])})", ""]
 
+    if long_dir is not None:
+        import thesis_long
+
+        prefix = Path(os.path.relpath(long_dir.resolve(), report_path.parent.resolve())).as_posix() + "/"
+        L += thesis_long.markdown(json.loads((long_dir / "thesis_long.json").read_text()), prefix).splitlines() + [""]
+
     L += ["## Why the numbers differ", "",
           "- **Unconverged runs, on both sides.** The thesis's own convergence test (running-mean ratio) dilutes as "
           "1/k² and does not certify a plateau (docs/thesis.md, 'Convergence'); its runs ended at pass caps of 1e5-4e5. hsjax's plateau "
@@ -574,6 +582,8 @@ def main(argv=None) -> int:
     p.add_argument("--longer", type=Path, action="append", default=None,
                    help="a further results directory (other pour / shake runs) reported in its own section; "
                         "may be repeated")
+    p.add_argument("--long", type=Path, default=None,
+                   help="the thesis-length runs' folder (thesis_long.py's thesis_long.json) reported in its own section")
     p.add_argument("--longer-note", type=str, action="append", default=None,
                    help="a sentence describing each --longer directory, in the same order")
     args = p.parse_args(argv)
@@ -603,7 +613,12 @@ def main(argv=None) -> int:
         label = str(path.resolve().relative_to(REPO)) if path.resolve().is_relative_to(REPO) else str(path)
         longers.append({"data": ldata, "made": lmade, "label": label, "note": notes[i] if i < len(notes) else ""})
         rebuilt += f" --longer {label}" + (" --longer-note '...'" if i < len(notes) else "")
-    report(data, made, fig_dir, args.report, args.results, rebuilt, longers)
+    if args.long is not None:
+        if not (args.long / "thesis_long.json").is_file():
+            raise SystemExit(f"--long: no thesis_long.json in {args.long}; run experiments/thesis_long.py first")
+        label = args.long.resolve()
+        rebuilt += " --long " + (str(label.relative_to(REPO)) if label.is_relative_to(REPO) else str(label))
+    report(data, made, fig_dir, args.report, args.results, rebuilt, longers, long_dir=args.long)
     print(f"wrote {args.report} and {len(made)} figures in {fig_dir}")
     return 0
 
