@@ -130,11 +130,14 @@ def fixed_last_order(scene, order_key, sweep):
 
 
 def use_order(order: str):
-    """Install the visiting order of this process (before anything is compiled)."""
+    """Install the visiting order of this process (before anything is compiled); returns the
+    function it replaced (``main`` puts it back and drops the compiled chunks that used it)."""
+    previous = draws.visiting_order
     if order == "fixed-last":
         draws.visiting_order = fixed_last_order
     elif order != "random":
         raise SystemExit(f"order: expected one of {ORDERS}, got {order!r}")
+    return previous
 
 
 def closure_metrics(positions, diameters, box, periodic) -> list:
@@ -202,14 +205,27 @@ def closure_slope(summary: list, since: int) -> dict:
 
 
 def main(argv=None) -> dict:
+    """Run the study (see the module doc); a caller's process gets its visiting order and float
+    width back afterwards (the library default is never changed for anyone else)."""
+    import jax
+
     args = parser().parse_args(argv)
     s = settings(args)
-    timer = tc.Timer()
-    if args.float64:
-        import jax
+    x64 = jax.config.read("jax_enable_x64")
+    previous = use_order(s["order"])
+    try:
+        if args.float64:
+            jax.config.update("jax_enable_x64", True)
+        return _study(args, s)
+    finally:
+        if draws.visiting_order is not previous:
+            draws.visiting_order = previous
+            jax.clear_caches()  # compiled chunks hold the order they were traced with
+        jax.config.update("jax_enable_x64", x64)
 
-        jax.config.update("jax_enable_x64", True)
-    use_order(s["order"])
+
+def _study(args, s) -> dict:
+    timer = tc.Timer()
     scene = thesis_scene(n=int(args.n), box=(float(args.floor), float(args.floor), 5.0), dtype=s["dtype"])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

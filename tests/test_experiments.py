@@ -46,6 +46,7 @@ import make_report  # noqa: E402
 import thesis_anneal  # noqa: E402
 import thesis_common as tc  # noqa: E402
 import thesis_contacts  # noqa: E402
+import thesis_long  # noqa: E402
 import thesis_pour  # noqa: E402
 import thesis_shake  # noqa: E402
 import thesis_sizes  # noqa: E402
@@ -310,6 +311,42 @@ def test_contact_closure_study(tmp_path):
     first, last = data["records"][0]["replicas"], data["records"][-1]["replicas"]
     assert np.mean([r["mean_height_over_d"] for r in last]) < np.mean([r["mean_height_over_d"] for r in first])
     assert data["slope"]["all"]["points"] == 4
+
+
+@pytest.mark.slow
+def test_thesis_length_chain_in_miniature(tmp_path):
+    """The thesis-length runs in miniature, each by its script, then thesis_long.py and
+    make_report --long: every table and figure is made from them and lands in the report."""
+    long_dir = tmp_path / "long"
+    small = ["--n", "60", "--floor", "1.2", "--replicas", "2", "--max-passes", "400", "--first", "100",
+             "--checkpoints", "3", "--chunk", "100", "--extra-points", "300"]
+    thesis_sizes.main(["--systems", "64:0.75", "--replicas", "2", "--max-sweeps", "300", "--criterion", "passes",
+                       "--window", "100", "--out", str(long_dir / "sizes_passes")])
+    for folder, extra in (("contacts_f32", []), ("contacts_f64", ["--float64"]),
+                          ("contacts_fixed_last", ["--order", "fixed-last"])):
+        thesis_contacts.main(small + extra + ["--out", str(long_dir / folder)])
+    thesis_sizes.main(["--systems", "64:0.75", "--replicas", "2", "--max-sweeps", "300", "--window", "100",
+                       "--out", str(long_dir / "sizes_plateau")])
+    thesis_anneal.main(["--scale", "0.002", "--replicas", "2", "--no-control", "--out", str(long_dir / "anneal")])
+    result = thesis_long.main(["--long", str(long_dir), "--short", str(tmp_path / "none"), "--size-passes", "300"])
+    # the N = 1000 slot of the size table comes from the contact-closure beds at --size-passes
+    assert [r["n"] for r in result["sizes"]["passes"]["rows"]] == [64, 60]
+    assert result["sizes"]["passes"]["rows"][1]["source"] == "contacts_f32/beds_300.npz"
+    runs = result["contacts"]["runs"]
+    assert set(runs) == {"contacts_f32", "contacts_f64", "contacts_fixed_last"}
+    assert all(r["overlaps_float64"] == [0, 0] and r["min_gap"] >= 0 for r in runs.values())
+    assert runs["contacts_f64"]["settings"]["dtype"] == "float64"
+    # the orders differ, so the trajectories do; the comparison is made at every common point
+    assert [r["passes"] for r in result["contacts"]["comparisons"]["contacts_fixed_last"]] == [100, 200, 300, 400]
+    assert sorted(result["figures"]) == ["contacts_gap.png", "contacts_z.png", "sizes_long.png"]
+    box = result["anneal"]["boxes"][0]
+    assert box["nearest_to_thesis"] in box["annealed"] and max(box["overlaps"]) == 0
+    report = tmp_path / "R.md"
+    make_report.main(["--results", str(long_dir / "sizes_passes"), "--long", str(long_dir), "--report", str(report),
+                      "--figures", str(tmp_path / "figs")])
+    text = report.read_text()
+    assert "## At the thesis's run lengths" in text and "(long/contacts_gap.png)" in text
+    assert "which measure gives 0.618" in text
 
 
 # ----------------------------------------------------------------------------- the C yardstick
