@@ -170,13 +170,10 @@ def checkerboard_sweep_one(scene, cell_capacity: int, member_key, state: Packing
         same_cell = jnp.all(cell_coords(trial) == cell_coords(jnp.where(valid[:, None], old, 0.0)), axis=1)
         nb = nbrs[safe]  # (M, K)
         others = flat[3 * nb[..., None] + axis3]  # (M, K, 3)
-        dr = space.minimum_image_kernel(others - trial[:, None, :], side, inverse_side)
-        r2 = jnp.sum(dr * dr, axis=-1)
-        if poly:
-            contact = 0.5 * (diameters[safe][:, None] + diam_pad[nb])
-            overlap = jnp.any(r2 < rules.contact_squared(contact, dtype), axis=1)
-        else:
-            overlap = jnp.any(r2 < contact_mono, axis=1)
+        overlap = jnp.any(rules.inside_contact(  # (M, K)
+            trial[:, None, :], others, coordinate_axis=-1, periodic_sides=(side, inverse_side),
+            contact=0.5 * (diameters[safe][:, None] + diam_pad[nb]) if poly else None,
+            mono_contact2=contact_mono), axis=1)
         ok = valid & same_cell & ~overlap & active[safe]
         if bounds is not None:
             ok &= ~jnp.any((trial < bounds[0][safe]) | (trial > bounds[1][safe]), axis=1)

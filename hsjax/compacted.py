@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from . import space
-from .rules import contact_squared, own_move_tests
+from .rules import contact_squared, inside_contact, own_move_tests
 
 __all__ = ["GATHER_BLOCK", "compacted_sweep"]
 
@@ -78,21 +78,18 @@ def compacted_sweep(scene, order, displacement, log_u, positions, active, neighb
     flat = jnp.concatenate([positions, jnp.full((1, 3), jnp.nan, dtype)]).reshape(-1)
     nbr_pad = jnp.concatenate([neighbours, jnp.full((1, num_neighbours), n, jnp.int32)])
     axis3 = jnp.arange(3, dtype=jnp.int32)
+    contact2 = None
     if poly:
         diam_pad = jnp.concatenate([diameters.astype(dtype), jnp.zeros((1,), dtype)])
     else:
         contact2 = contact_squared(diameters[0].astype(dtype), dtype)
 
+    periodic_sides = (side, inverse_side) if any_periodic else None
+
     def close(a, b, d_a, d_b):
         """(…,) bool: centres a and b (…, 3) strictly closer than contact."""
-        dr = b - a
-        if any_periodic:
-            dr = space.minimum_image_kernel(dr, side, inverse_side)
-        r2 = jnp.sum(dr * dr, axis=-1)
-        if poly:
-            contact = 0.5 * (d_a + d_b)
-            return r2 < contact_squared(contact, dtype)
-        return r2 < contact2
+        return inside_contact(a, b, coordinate_axis=-1, periodic_sides=periodic_sides,
+                              contact=0.5 * (d_a + d_b) if poly else None, mono_contact2=contact2)
 
     # 3. Neighbour tests of the survivors, one per loop step.
     def body(s, carry):

@@ -12,14 +12,17 @@ when it
   of a few rounding errors (:func:`contact_squared`) so that a configuration the kernel accepts
   holds no overlap when its stored coordinates are checked exactly (in float64).
 
-The first two involve only the moving sphere (:func:`own_move_tests`); the third its neighbours.
+The first two involve only the moving sphere (:func:`own_move_tests`); the third its neighbours
+(:func:`inside_contact`).
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["CONTACT_MARGIN", "contact_squared", "wall_bounds", "own_move_tests"]
+from . import space
+
+__all__ = ["CONTACT_MARGIN", "contact_squared", "inside_contact", "wall_bounds", "own_move_tests"]
 
 #: Relative margin on the squared contact distance, per float type. Accepting a pair whose
 #: computed ``fl(r^2) >= fl(sigma^2)`` guarantees only ``r / sigma - 1 >= -(16 u + (sqrt(3)/2)
@@ -38,6 +41,32 @@ def contact_squared(contact, dtype):
     kernel computing in ``dtype`` (exactly representable factor; see :data:`CONTACT_MARGIN`)."""
     factor = 1.0 + CONTACT_MARGIN[jnp.dtype(dtype).name]
     return contact * contact * jnp.asarray(factor, dtype)
+
+
+def inside_contact(trial, others, *, coordinate_axis, periodic_sides=None, contact=None, mono_contact2=None):
+    """Bool array: True where a centre of ``others`` lies strictly inside contact of ``trial``.
+
+    The overlap test of every kernel: the minimum-image separation, its squared length summed
+    over the coordinate axis, compared with :func:`contact_squared`. Written once so that every
+    kernel rounds the same way (the kernels are checked bit for bit against each other).
+
+    Args:
+        trial: the moving centre, broadcastable against ``others`` [length].
+        others: the neighbours' centres, the coordinates along ``coordinate_axis`` [length].
+        coordinate_axis: the axis of ``others - trial`` that holds x, y, z.
+        periodic_sides: ``(side, inverse_side)`` of the periodic axes, shaped to broadcast against
+            the separation (:func:`hsjax.space.minimum_image_kernel`); None: no periodic axis.
+        contact: per-pair contact distance ``(d_i + d_j) / 2`` (polydisperse scenes), shaped like
+            the result; or None with ``mono_contact2``, the one squared contact of a monodisperse
+            scene (``contact_squared(d, dtype)``, computed once by the caller).
+    """
+    dr = others - trial
+    if periodic_sides is not None:
+        dr = space.minimum_image_kernel(dr, *periodic_sides)
+    r2 = jnp.sum(dr * dr, axis=coordinate_axis)
+    if contact is not None:
+        return r2 < contact_squared(contact, dr.dtype)
+    return r2 < mono_contact2
 
 
 def wall_bounds(scene, radius, dtype):

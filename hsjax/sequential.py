@@ -93,6 +93,8 @@ def ensemble_core(scene, order, displacement, log_u, positions, active, neighbou
         xs = {k: (squeeze(v) if k != "i" else v) for k, v in xs.items()}
         if bounds is not None:
             bounds = (squeeze(bounds[0]), squeeze(bounds[1]))
+    # the separations are (k, 3) + tail: the sides broadcast along the leading neighbour axis
+    periodic_sides = (side[None], inverse_side[None]) if any_periodic else None
 
     def body(carry, x):
         flat, accepted = carry
@@ -109,15 +111,9 @@ def ensemble_core(scene, order, displacement, log_u, positions, active, neighbou
             # gather-free vector work that never needs a rebuild (neighbours.auto_all_pairs
             # says when it beats the list).
             others = flat.reshape((n + 1, 3) + tail)
-            dr = others - trial[None]
-            if any_periodic:
-                dr = space.minimum_image_kernel(dr, side[None], inverse_side[None])
-            r2 = jnp.sum(dr * dr, axis=1)  # (N + 1,) + tail
-            if poly:
-                contact = 0.5 * (x["d_i"][None] + diam_all)
-                close = r2 < rules.contact_squared(contact, dtype)
-            else:
-                close = r2 < contact2
+            close = rules.inside_contact(  # (N + 1,) + tail
+                trial[None], others, coordinate_axis=1, periodic_sides=periodic_sides,
+                contact=0.5 * (x["d_i"][None] + diam_all) if poly else None, mono_contact2=contact2)
             not_self = (slot_ids != i).reshape((n + 1,) + (1,) * len(tail))
             return jnp.any(close & present & not_self, axis=0)
 
@@ -135,16 +131,13 @@ def ensemble_core(scene, order, displacement, log_u, positions, active, neighbou
                 if batch > 1:
                     index = index * batch + member
                 others = flat_1d[index]  # (k, 3) + tail
-                dr = others - trial[None]
-                if any_periodic:
-                    dr = space.minimum_image_kernel(dr, side[None], inverse_side[None])
-                r2 = jnp.sum(dr * dr, axis=1)  # (k, B)
+                contact = None
                 if poly:
                     d_j = diam_flat[ids * batch + member if batch > 1 else ids]
                     contact = 0.5 * (x["d_i"][None] + d_j)
-                    overlap |= jnp.any(r2 < rules.contact_squared(contact, dtype), axis=0)
-                else:
-                    overlap |= jnp.any(r2 < contact2, axis=0)
+                overlap |= jnp.any(rules.inside_contact(  # (k,) + tail
+                    trial[None], others, coordinate_axis=1, periodic_sides=periodic_sides, contact=contact,
+                    mono_contact2=contact2), axis=0)
             return overlap
 
         uphill = None
