@@ -297,16 +297,23 @@ def test_hard_wall_sum_rule_reduced():
 
 @pytest.fixture(scope="module")
 def slab200():
-    """The sum-rule slab: N = 200, L = 6 d, T* = 1 (n_A = 5.556), 8 x 14000 sweeps."""
-    return slab_run(200, 6.0, 1.0, members=8, equilibrate=3000, production=14000, every=4, seed=40)
+    """The sum-rule slab: N = 200, L = 6 d, T* = 1 (n_A = 5.556), 16 x 14000 sweeps.
+
+    16 members, not 8: the LDA test asserts that its jackknife error is small enough for its
+    tolerance, and a jackknife over 8 members estimates that error with a relative scatter of
+    1/sqrt(2 x 7) = 27 %: an 8-member run (after a change of the streams' last bits) drew 0.91 %
+    at 5.5-6 d against the 0.71 % the 2.5 % tolerance needs at 3.5 sigma. 16 members shrink the
+    error by sqrt(2) and its scatter to 18 %.
+    """
+    return slab_run(200, 6.0, 1.0, members=16, equilibrate=3000, production=14000, every=4, seed=40)
 
 
 @pytest.mark.slow
 def test_hard_wall_sum_rule_full(slab200):
     """rho(contact) d^3 = n_A/T* = 5.5556 within 5 % (exact sum rule).
 
-    Standard error ~1 % (jackknife over 8 members; an independent single-chain run gave 1.3 % for 2e5
-    sweeps of one chain), so 5 % is >= 3.5 standard errors (asserted).
+    Standard error ~0.7 % (jackknife over 16 members; ~1 % over 8; an independent single-chain run
+    gave 1.3 % for 2e5 sweeps of one chain), so 5 % is >= 3.5 standard errors (asserted).
     """
     check_sum_rule(slab200, 0.05)
 
