@@ -40,9 +40,11 @@ def setup(*modules: str) -> str:
     stdlib = "\n".join(f"import {m}" for m in sorted({"json", "time", *modules}))
     return stdlib + """
 
+import hsjax
 import matplotlib.pyplot as plt
 import numpy as np
 
+hsjax.use_cores()  # one JAX CPU device per core, before any JAX work: ensembles split over them
 t_start = time.perf_counter()
 plt.rcParams.update({"figure.dpi": 90, "axes.grid": True, "grid.alpha": 0.3})
 """
