@@ -538,10 +538,18 @@ def report(data, made, fig_dir: Path, report_path: Path, results: Path, rebuilt:
           "of compacting (see the per-cycle φ figure and the shake tables: hundreds of passes per cycle lower φ). The "
           "thesis's 40,000 passes per cycle (20,000 in Sec. 4.5) are needed for its +0.03; shorter forms test the "
           "protocol, not its result.",
-          "- **Tight-tolerance coordination measures how closed the contacts are.** Z(1.01 d) counts partners within 1 % "
-          "of contact. A T* = 0 Metropolis bed closes its gaps only slowly (the median nearest-neighbour gap falls with the "
-          "passes: ~1e-3 d after 2e4 passes here, 6.6e-6 d after the thesis's 4.15e5), so Z(1.01 d) is far below the "
-          "thesis's while Z(1.10 d), which is insensitive to the last few 1e-3 d, already agrees.",
+          "- **Tight-tolerance coordination measures how closed the contacts are, and the thesis's contacts are closed "
+          "far beyond what its algorithm gives in its run length.** Z(1.01 d) counts partners within 1 % of contact. In "
+          "the thesis-length runs (section above) the median nearest-neighbour gap of the thesis pour falls as a power "
+          "law, gap ∝ passes^-0.35 (5e2 to 4.15e5 passes), to 5.3e-4 d at 4.15e5 passes, 80 times the thesis's 6.6e-6 "
+          "d; at that rate 6.6e-6 d would take 1e11-3e11 passes. float64 gives the same gaps as float32 (5.3e-4 d; float32's "
+          "contact margin, 1.9e-6 d, only sets the smallest gap), and the thesis's fixed-last visiting order gives the "
+          "same as a fresh permutation. So neither length, float32 nor the visiting order explains the difference. The "
+          "thesis's C.9 has all 710 unique nearest-neighbour distances within 2e-4 d of contact and 65 % within 1e-5 d; "
+          "hsjax's beds have 723 unique distances (so the de-duplication matches) but only 18 % within 2e-4 d and 1 % "
+          "within 1e-5 d. Not tested: the VAX RAN generator of the moves and the chain of restarts its 60,009-pass arrays "
+          "forced. Z(1.10 d) and Z(1.05 d), insensitive to the last 1e-3 d, exceed the thesis's (7.29 / 6.31 against "
+          "6.90 / 5.97) while Z(1.01 d) stays below it (4.64 against 4.98).",
           "- **Corrected density.** The thesis's correction φ (D_mnn / d)³ is arithmetically inconsistent (0.5335 × 1.0000198 "
           "= 0.53351, printed 0.5338; Sec. 4.5). It is a tiny correction (the cube of a ratio within 1e-4 of 1) and "
           "is reported here only for completeness.",
@@ -552,12 +560,19 @@ def report(data, made, fig_dir: Path, report_path: Path, results: Path, rebuilt:
           "shaken bed; the pour's 5.97 vs 5.91. They come from different runs and (for 6.46) an unstated tolerance.",
           "- **Annealing box.** L = 4 d exactly: a 4 × 4 square layer fits the periodic cell, so the thesis's 0.617-0.618 "
           "may be commensurate ordering; see the q6 / control-box table. For a bed only 3.7 d deep the measure matters "
-          "by ~0.1 (compare the whole-bed and core columns), and the thesis does not state its measure. Its non-annealed 0.565 (550k passes) also "
+          "by ~0.1 (compare the whole-bed and core columns), and the thesis does not state its measure. With 8 replicas "
+          "of the full schedule, the readings near 0.618 are the Voronoi fraction of the core cells (0.619) and the "
+          "core with 0.5 d margins (0.614), both over spheres whose q6 is above the crystallinity threshold, and the "
+          "clipped spherical growth (0.623); the whole bed gives 0.542 and plane growth 0.590; the 4.5 d control box "
+          "gives the same picture (section above). Its non-annealed 0.565 (550k passes) also "
           "disagrees with its own 0.553 ± 0.01 for the same 64-sphere system (Sec. 4.4). Scott's value is quoted there "
           "as 0.606 (Matheson's); Scott's are 0.601 / 0.637. '5.2 per cent' is the absolute difference.",
           "- **System sizes.** The thesis's 'φ reported' for Sec. 4.4 has no stated method; beds of 64 spheres of d = 0.75 "
           "are only ~3.7 d deep, so floor layering and the free surface dominate any whole-bed number. Sec. 4.4 says "
-          "44,000 passes, Sec. 5 says 400,000.", ""]
+          "44,000 passes, Sec. 5 says 400,000. At 400,000 passes (8 replicas, plateau disabled) the plane-growth gap to "
+          "the thesis closes by 30-61 % at every size: N = 125, 216 and 1000 come within the thesis's ±0.01 (0.531 / 0.535 "
+          "/ 0.550 against 0.535 / 0.545 / 0.555) and the 64-sphere bed's mean height reaches the thesis's (1.484 ± 0.023 "
+          "against 1.490 in), while N = 64 and 343 stay 0.024-0.027 low.", ""]
 
     past = sorted((HERE / "results" / "past_thesis").glob("*.md"))
     if past:

@@ -111,6 +111,11 @@ def contacts(long_dir: Path) -> dict:
                         "min_gap": min(r["min_gap"] for r in data["summary"]),
                         "wall_time_s": (data.get("wall_time_s") or {}).get("total"),
                         "final": last, "complete": data.get("wall_time_s") is not None}
+        late = (data.get("slope") or {}).get("late") or {}
+        if late.get("slope") and late["slope"] < 0:
+            # where the fitted power law reaches the thesis's gap
+            runs[folder]["passes_to_thesis_gap"] = THESIS_GAP_PASSES * (
+                late["gap_at_415000"] / THESIS_GAP) ** (-1.0 / late["slope"])
     comparisons = {}
     base = runs.get("contacts_f32")
     for other in ("contacts_f64", "contacts_fixed_last"):
@@ -296,8 +301,10 @@ def markdown(result: dict, fig_prefix: str) -> str:
                             for r in run["summary"]]), ""]
             sl = (run.get("slope") or {}).get("late") or {}
             if sl.get("slope") is not None:
-                L += [f"Power law after 2e4 passes: gap ∝ passes^{sl['slope']:.2f}; float64 overlap recheck of "
-                      f"the final beds: {run['overlaps_float64']} overlapping pairs.", ""]
+                reach = run.get("passes_to_thesis_gap")
+                L += [f"Power law after 2e4 passes: gap ∝ passes^{sl['slope']:.2f}"
+                      + ("" if reach is None else f", which reaches the thesis's 6.6e-6 d after {reach:.1e} passes")
+                      + f"; float64 overlap recheck of the final beds: {run['overlaps_float64']} overlapping pairs.", ""]
         for other, rows in result["contacts"]["comparisons"].items():
             if rows:
                 L += [f"{runs[other]['label']} against float32 random order, median gap ratio per record point: "
