@@ -53,6 +53,11 @@ def _mean(stat):
     return None if stat is None else stat.get("mean")
 
 
+def _slim(row: dict) -> dict:
+    """A size row without its per-replica tables (they stay in each run's own JSON)."""
+    return {k: v for k, v in row.items() if k != "replicas"}
+
+
 def size_rows(long_dir: Path, size_passes: int) -> dict:
     """The size study's rows per form: ``passes`` (400k, plateau disabled, N = 1000 from the
     contact-closure beds), ``n64_550k``, ``plateau``."""
@@ -67,12 +72,12 @@ def size_rows(long_dir: Path, size_passes: int) -> dict:
                                       np.full(len(z["positions"]), int(z["passes"])))
         rows.append(json.loads(json.dumps(tc.io.json_ready(row))))
         rows[-1]["source"] = f"contacts_f32/beds_{size_passes}.npz"
-    forms["passes"] = {"rows": rows, "settings": None if sizes is None else sizes["settings"],
+    forms["passes"] = {"rows": [_slim(r) for r in rows], "settings": None if sizes is None else sizes["settings"],
                        "wall_time_s": None if sizes is None else sizes["wall_time_s"]["total"],
                        "command": None if sizes is None else sizes["command"]}
     for key, folder in (("n64_550k", "sizes_64_550k"), ("plateau", "sizes_plateau")):
         data = _read(long_dir / folder / "thesis_sizes.json")
-        forms[key] = None if data is None else {"rows": data["systems"], "settings": data["settings"],
+        forms[key] = None if data is None else {"rows": [_slim(r) for r in data["systems"]], "settings": data["settings"],
                                                 "wall_time_s": data["wall_time_s"]["total"],
                                                 "command": data["command"]}
     return forms
@@ -359,7 +364,8 @@ def main(argv=None) -> dict:
         raise SystemExit(f"long: no folder {long_dir}")
     short = _read(args.short / "thesis_sizes.json")
     result = {"sizes": size_rows(long_dir, int(args.size_passes)),
-              "short_sizes": None if short is None else {"rows": short["systems"], "settings": short["settings"]},
+              "short_sizes": None if short is None else {"rows": [_slim(r) for r in short["systems"]],
+                                                         "settings": short["settings"]},
               "contacts": contacts(long_dir), "anneal": anneal(long_dir)}
     result["size_closure"] = gap_closure(short["systems"] if short else [], result["sizes"]["passes"]["rows"])
     result["figures"] = figures(result, long_dir)
