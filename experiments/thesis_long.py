@@ -254,7 +254,8 @@ def _passes(row):
 def markdown(result: dict, fig_prefix: str) -> str:
     L = ["## At the thesis's run lengths", "",
          "The size study, the contact closure and the anneal rerun at the thesis's own lengths "
-         "(`experiments/thesis_long.py` combines the runs; commands and wall times below). "
+         "(`experiments/thesis_long.py` combines the runs; the commands below ran from `experiments/`, with their "
+         "wall times on this 2-core CPU). "
          "Spreads are sample standard deviations over replicas.", ""]
     sizes = result["sizes"]
     L += ["### System size at 400 000 passes (plateau disabled)", ""]
@@ -276,6 +277,8 @@ def markdown(result: dict, fig_prefix: str) -> str:
                  _f(r["mean_height"]), _passes(r), int((r.get("overlapping_pairs") or {}).get("max") or 0))
                 for r in form["rows"]]
         L += [tc_table(head, rows), ""]
+        if key == "plateau":
+            L += [plateau_sentence(form["rows"], sizes["passes"]["rows"]), ""]
     L += [f"The N = 1000 row is the float32 contact-closure pour below at 400 000 passes (same scene). "
           f"Commands: `{(sizes['passes'] or {}).get('command')}` "
           f"({(sizes['passes'] or {}).get('wall_time_s') or 0:.0f} s)"]
@@ -325,7 +328,8 @@ def markdown(result: dict, fig_prefix: str) -> str:
               f"`{ann['command']}` ({ann['wall_time_s']:.0f} s), {ann['settings']['replicas']} replicas per group. "
               "Every reading of the packing density at the end of the schedule, with the local q6 of the spheres of "
               "the same region against the crystallinity threshold (halfway from the box's not-annealed beds to "
-              "perfect hcp).", ""]
+              "perfect hcp). In boxes 4-4.5 d wide the thesis's 2 d, 3 d and 4 d sample cubes all span the whole "
+              "floor, so its three spherical-growth columns select (nearly) the same centres.", ""]
         for b in ann["boxes"]:
             c = b["crystallinity"]
             L += [f"**{b['label']}** (N = {b['n']}, L = {b['floor_over_d']:.2f} d): q6 threshold {c['threshold']:.3f} "
@@ -344,6 +348,20 @@ def markdown(result: dict, fig_prefix: str) -> str:
                       f"{_f(cmp_['whole_bed']['phi'])}, core {_f(cmp_['core_1d']['phi'])}, plane growth "
                       f"{_f(cmp_['plane_growth']['phi'])}.", ""]
     return "\n".join(L).rstrip() + "\n"
+
+
+def plateau_sentence(plateau_rows, long_rows) -> str:
+    """Where the plateau criterion stopped, against the cap, and what the longer runs add."""
+    longest = max(int(np.max(r["passes"])) for r in plateau_rows)
+    cap = {r["n"]: r for r in long_rows}
+    gains = [_mean(cap[r["n"]]["plane_growth_mean"]) - _mean(r["plane_growth_mean"]) for r in plateau_rows
+             if r["n"] in cap and _mean(r["plane_growth_mean"]) is not None]
+    text = (f"With the plateau criterion every member stopped by {longest} passes, long before the cap: the "
+            "criterion, not the cap, ends such a study")
+    if gains:
+        text += (f", and the beds were still compacting there: at 400 000 passes plane growth is higher by "
+                 f"{min(gains):.3f}-{max(gains):.3f}")
+    return text + "."
 
 
 def tc_table(header, rows):
