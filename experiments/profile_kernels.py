@@ -4,13 +4,15 @@ The thesis pour (N = 1000, d = 0.3, athermal, delta = 0.05): a sweep of one pack
 ``hsjax.compacted.compacted_sweep`` (walls and energy test for all N visits first, the neighbour
 test for the survivors only; what ``hsjax pour`` runs for one packing) or
 ``hsjax.sequential.ensemble_core`` (every visit one ``lax.scan`` step; the ensemble kernel at
-B = 1). Both get the same random numbers and the same list and must return the same positions
+B = 1). With ``--members B`` the same for B packings sharing each sweep's visiting order:
+``hsjax.compacted.compacted_ensemble`` (the compacted kernel member after member, what an
+ensemble runs) against ``ensemble_core`` stepping all members in lockstep. Both get the same random numbers and the same list and must return the same positions
 (checked before timing). Timed on two states: the random-insertion start (a falling gas) and a
 bed settled for ``--settle`` sweeps. The random numbers are drawn outside the timed call;
 ``rng`` is their own cost per sweep. Rounds are interleaved so load changes hit every variant
 alike; medians are printed.
 
-    python3 experiments/profile_kernels.py [--settle 4000] [--repeats 7]
+    python3 experiments/profile_kernels.py [--settle 4000] [--repeats 7] [--members 8]
 """
 
 from __future__ import annotations
@@ -38,18 +40,27 @@ def main(argv=None):
     parser.add_argument("--settle", type=int, default=4000, help="sweeps of the settled state")
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--calls", type=int, default=20, help="sweeps per timed round")
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "profile_kernels.csv"))
+    parser.add_argument("--members", type=int, default=1,
+                        help="packings B sharing the visiting order (B > 1: the lockstep kernel against the "
+                             "compacted kernel member after member)")
+    parser.add_argument("--out", default=None,
+                        help="CSV (default results/profile_kernels.csv, or profile_kernels_B<members>.csv)")
     args = parser.parse_args(argv)
+    if args.members < 1:
+        parser.error(f"--members: expected an integer >= 1, got {args.members}")
+    if args.out is None:
+        name = "profile_kernels.csv" if args.members == 1 else f"profile_kernels_B{args.members}.csv"
+        args.out = os.path.join(HERE, "results", name)
     scene = thesis_scene()
-    params = default_params(scene)
-    batched = jax.tree_util.tree_map(lambda v: jnp.asarray(v)[None], params)
-    start = np.asarray(initial.random_insertion(scene, 0))
-    states = {"falling start": run.make_ensemble(scene, start[None], seed=0)}
+    members = args.members
+    params = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(jnp.asarray(v), (members,)), default_params(scene))
+    starts = np.stack([np.asarray(initial.random_insertion(scene, k)) for k in range(members)])
+    states = {"falling start": run.make_ensemble(scene, starts, seed=0)}
     settled = run.run_sweeps(states["falling start"], args.settle, chunk=500).ensemble
     states[f"settled ({args.settle} sweeps)"] = run.make_ensemble(
         scene, np.asarray(settled.state.positions), seed=0)
-    key = jax.random.PRNGKey(1)
-    draw = jax.jit(lambda s: mp.sweep_randomness(scene, key, key, s, params.max_move))
+    ens0 = states["falling start"]
+    draw = jax.jit(lambda s: mp.ensemble_randomness(scene, ens0.order_key, ens0.member_keys, s, params.max_move))
     rows = []
     for label, ens in states.items():
         st = ens.state
@@ -57,18 +68,18 @@ def main(argv=None):
 
         @jax.jit
         def one_step(pos, order, disp, log_u, st=st, ens=ens):
-            return sequential.ensemble_core(scene, order, disp[None], log_u[None], pos[None], st.active,
-                                            st.neighbours, ens.diameters, ens.weights, batched)
+            return sequential.ensemble_core(scene, order, disp, log_u, pos, st.active, st.neighbours,
+                                            ens.diameters, ens.weights, params)
 
         @jax.jit
         def packed(pos, order, disp, log_u, st=st, ens=ens):
-            return compacted.compacted_sweep(scene, order, disp, log_u, pos, st.active[0], st.neighbours[0],
-                                             ens.diameters[0], ens.weights[0], params)
+            return compacted.compacted_ensemble(scene, order, disp, log_u, pos, st.active, st.neighbours,
+                                                ens.diameters, ens.weights, params)
 
-        pos = st.positions[0]
+        pos = st.positions
         a, acc_a = one_step(pos, order, disp, log_u)
         b, acc_b = packed(pos, order, disp, log_u)
-        assert np.array_equal(np.asarray(a[0]), np.asarray(b)) and int(acc_a[0]) == int(acc_b)
+        assert np.array_equal(np.asarray(a), np.asarray(b)) and np.array_equal(np.asarray(acc_a), np.asarray(acc_b))
         calls = {"one trial per step": lambda: one_step(pos, order, disp, log_u),
                  "compacted": lambda: packed(pos, order, disp, log_u),
                  "rng": lambda: draw(jnp.int32(0))}
@@ -84,9 +95,9 @@ def main(argv=None):
         base = float(np.median(times["one trial per step"]))
         for name, values in times.items():
             med = float(np.median(values))
-            rows.append({"state": label, "kernel": name, "ms_per_sweep": round(1e3 * med, 4),
+            rows.append({"members": members, "state": label, "kernel": name, "ms_per_sweep": round(1e3 * med, 4),
                          "speedup_vs_one_trial_per_step": round(base / med, 3) if name != "rng" else "",
-                         "accepted": int(acc_a[0]), "capacity": ens.spec.capacity})
+                         "accepted": int(np.sum(acc_a)), "capacity": ens.spec.capacity})
             print(f"{label:28s} {name:20s} {1e3 * med:8.3f} ms/sweep"
                   + (f"  {base / med:5.2f}x" if name != "rng" else ""))
     os.makedirs(os.path.dirname(args.out), exist_ok=True)

@@ -16,8 +16,11 @@ In an athermal pour about half of all trials are uphill and never reach step 3. 
 is bit-identical to the one-trial-per-step kernel and to the O(N^2) reference sweep
 (``tests/test_compacted.py``, ``tests/test_metropolis.py``).
 
-Only for one packing with a Verlet list (the ensemble kernel shares one visiting order across
-members, whose survivors differ; the list-free kernel has no gather to save).
+It runs for every packing with a Verlet list: :func:`compacted_ensemble` takes an ensemble's
+members one after another (``lax.map``), each over its own survivors, since members that share a
+visiting order still have different survivors. The list-free kernel has no gather to save.
+Measured against the lockstep kernel of :mod:`hsjax.sequential`: ``experiments/profile_kernels.py``
+(``--members B``).
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ import jax.numpy as jnp
 from . import space
 from .rules import contact_squared, inside_contact, own_move_tests
 
-__all__ = ["GATHER_BLOCK", "compacted_sweep"]
+__all__ = ["GATHER_BLOCK", "compacted_sweep", "compacted_ensemble"]
 
 #: Neighbours gathered per block (XLA:CPU's gather fusion slows per element past ~100 elements).
 GATHER_BLOCK = 32
@@ -110,3 +113,31 @@ def compacted_sweep(scene, order, displacement, log_u, positions, active, neighb
 
     flat, accepted = jax.lax.fori_loop(0, count, body, (flat, jnp.zeros((), jnp.int32)))
     return flat[: 3 * n].reshape(n, 3), accepted
+
+
+def compacted_ensemble(scene, order, displacement, log_u, positions, active, neighbours, diameters, weights,
+                       params):
+    """One sequential sweep of B packings sharing a visiting order, each through its own list.
+
+    The one-packing kernel member after member (``lax.map``; B = 1 calls it directly): each member
+    loops over its own survivors, where the batch-minor kernel steps all members in lockstep over
+    every visit. Bit for bit the same as :func:`hsjax.sequential.ensemble_core` on the same inputs.
+
+    Args (B members, N spheres, K neighbours): order (N,); displacement (B, N, 3) [length];
+    log_u (B, N); positions (B, N, 3); active (B, N); neighbours (B, N, K); diameters, weights
+    (B, N); params: :class:`~hsjax.state.SweepParams` with (B,) leaves.
+
+    Returns:
+        ``(new positions (B, N, 3), accepted (B,) int32)``.
+    """
+    if positions.shape[0] == 1:
+        one = jax.tree_util.tree_map(lambda v: v[0], params)
+        new, accepted = compacted_sweep(scene, order, displacement[0], log_u[0], positions[0], active[0],
+                                        neighbours[0], diameters[0], weights[0], one)
+        return new[None], accepted[None]
+
+    def member(args):
+        disp, lu, pos, act, nbr, d, w, par = args
+        return compacted_sweep(scene, order, disp, lu, pos, act, nbr, d, w, par)
+
+    return jax.lax.map(member, (displacement, log_u, positions, active, neighbours, diameters, weights, params))

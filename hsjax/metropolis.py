@@ -35,9 +35,9 @@ Strategies.
   one trial per sweep. This is HOOMD-blue's HPMC scheme; it parallelises over cells (GPU).
 
 Where each piece lives: the move rules (walls, energy test) in :mod:`hsjax.rules`; the random
-numbers in :mod:`hsjax.draws`; the kernels in :mod:`hsjax.compacted` (one packing with a list:
-own-move tests first, neighbours for the survivors), :mod:`hsjax.sequential` (the batch-minor
-ensemble kernel, also list-free) and :mod:`hsjax.checkerboard`; the neighbour lists' allocate,
+numbers in :mod:`hsjax.draws`; the kernels in :mod:`hsjax.compacted` (packings with a list:
+own-move tests first, neighbours for each member's survivors), :mod:`hsjax.sequential` (the
+batch-minor lockstep kernel: list-free runs, and the reference form of the compacted one) and :mod:`hsjax.checkerboard`; the neighbour lists' allocate,
 build, update and grow in :mod:`hsjax.neighbours`. This module puts them together into a sweep
 (:func:`ensemble_sweep`) and the blackjax-style pair (:func:`metropolis`).
 
@@ -181,13 +181,11 @@ def sequential_sweep(scene, order_key, member_keys, state: PackingState, params:
     if randomness is None:
         randomness = draws.ensemble_randomness(scene, order_key, member_keys, state.sweep[0], params.max_move)
     order, displacement, log_u = randomness
-    if state.positions.shape[0] == 1 and state.neighbours.shape[-1] > 0:
-        # One packing with a list: own-move tests first, neighbours for the survivors only.
-        one = jax.tree_util.tree_map(lambda v: v[0], params)
-        new_one, accepted_one = compacted.compacted_sweep(
-            scene, order, displacement[0], log_u[0], state.positions[0], state.active[0],
-            state.neighbours[0], diameters[0], weights[0], one)
-        new_positions, accepted = new_one[None], accepted_one[None]
+    if state.neighbours.shape[-1] > 0:
+        # Packings with lists: own-move tests first, neighbours for each member's survivors only.
+        new_positions, accepted = compacted.compacted_ensemble(
+            scene, order, displacement, log_u, state.positions, state.active, state.neighbours, diameters,
+            weights, params)
     else:
         new_positions, accepted = sequential.ensemble_core(scene, order, displacement, log_u, state.positions,
                                                    state.active, state.neighbours, diameters, weights,

@@ -3,9 +3,10 @@
 A ``lax.scan`` over the N visits; each step reads the visited sphere of every member from a flat
 batch-minor array (element (sphere i, axis c, member b) at ``(3 i + c) B + b``: one contiguous
 slice for all members), gathers its K listed neighbours in blocks of :data:`GATHER_BLOCK`, applies
-the rules of :mod:`hsjax.rules` and writes the sphere back. With one member and a list the
-compacted kernel (:mod:`hsjax.compacted`) runs instead; this one serves B > 1 and the list-free
-(all pairs) case, and is the one-trial-per-step form the compacted kernel is checked against.
+the rules of :mod:`hsjax.rules` and writes the sphere back. With a Verlet list the compacted
+kernel (:mod:`hsjax.compacted`, member after member) runs instead; this one serves the list-free
+(all pairs) case and is the one-trial-per-step form the compacted kernel is checked against, bit
+for bit.
 """
 
 from __future__ import annotations

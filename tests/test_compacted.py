@@ -76,6 +76,33 @@ def test_compacted_equals_one_trial_per_step_kernel(name):
     assert initial.check_configuration(scene, np.asarray(reference[0], np.float64))["overlaps"] == 0
 
 
+@pytest.mark.parametrize("name", ["pour", "walls_poly"])
+def test_compacted_ensemble_equals_lockstep_kernel(name):
+    """Three members with their own lists and random numbers, one shared visiting order: member
+    after member through the compacted kernel equals all members in lockstep, bit for bit, and
+    members with different settled states have different survivors."""
+    scene = SCENES[name]()
+    starts = np.stack([initial.random_insertion(scene, k) for k in range(3)])
+    ens = run.make_ensemble(scene, starts, seed=11, all_pairs=False)
+    ens = run.run_sweeps(ens, 30, chunk=30).ensemble
+    st = ens.state
+    params = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(jnp.asarray(v), (3,)), default_params(scene))
+    kernel = jax.jit(lambda o, d, lu, pos: compacted.compacted_ensemble(
+        scene, o, d, lu, pos, st.active, st.neighbours, ens.diameters, ens.weights, params))
+    reference = result = st.positions
+    accepted_total = np.zeros(3, int)
+    for sweep in range(3):
+        order, disp, log_u = mp.ensemble_randomness(scene, ens.order_key, ens.member_keys, jnp.int32(sweep),
+                                                    params.max_move)
+        reference, accepted = sequential.ensemble_core(scene, order, disp, log_u, reference, st.active,
+                                                       st.neighbours, ens.diameters, ens.weights, params)
+        result, acc = kernel(order, disp, log_u, result)
+        assert np.array_equal(np.asarray(acc), np.asarray(accepted))
+        assert np.array_equal(np.asarray(result), np.asarray(reference))
+        accepted_total += np.asarray(accepted)
+    assert (accepted_total > 10).all() and len(set(accepted_total.tolist())) > 1
+
+
 def test_survivors_that_are_neighbours_in_one_step_see_each_others_moves():
     """Two spheres 1.2 d apart, visited back to back: the second trial is tested against the
     first's position after its move, accepted or not (sequential semantics)."""
