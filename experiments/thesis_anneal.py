@@ -77,12 +77,9 @@ def measure_variants(positions, diameters, box, periodic) -> dict:
     radii), ``spherical_corrected`` and ``voronoi_region`` / ``voronoi_local`` (cells inside the
     core). Values are mean / spread over the beds.
     """
-    pos = np.asarray(positions, np.float64)
-    batch, n = pos.shape[:2]
-    diam = np.broadcast_to(np.asarray(diameters, np.float64), (batch, n))
-    act = np.ones((batch, n), bool)
-    args = (pos, diam, box, periodic, act)
-    d = float(diam.mean())
+    args, d = tc.batch_args(positions, diameters, box, periodic)
+    pos, diam = args[0], args[1]
+    batch = pos.shape[0]
     phi_bed, tops = tc.bed_packing_fraction(*args)
 
     def ranges(lo, hi_margin):

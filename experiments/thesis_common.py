@@ -210,6 +210,15 @@ def _try(fn, *args, **kwargs):
         return None
 
 
+def batch_args(positions, diameters, box, periodic=(True, True, False)):
+    """``(args, d)``: the analysis arguments ``(positions (B, N, 3), diameters (B, N), box,
+    periodic, active (B, N) all True)`` of a batch of full beds in float64, and their mean diameter."""
+    pos = np.asarray(positions, np.float64)
+    batch, n = pos.shape[:2]
+    diam = np.broadcast_to(np.asarray(diameters, np.float64), (batch, n))
+    return (pos, diam, box, periodic, np.ones((batch, n), bool)), float(diam.mean())
+
+
 def bed_packing_fraction(positions, diameters, box, periodic=(True, True, False), active=None):
     """(B,) whole-bed packing fraction and (B,) bed tops, as ``hsjax analyze`` measures them:
     :func:`hsjax.analysis.bulk_packing_fraction` over ``[0, top]`` with ``top`` the measured bed

@@ -143,12 +143,9 @@ def use_order(order: str):
 def closure_metrics(positions, diameters, box, periodic) -> list:
     """Per replica of ``positions`` (B, N, 3): the gap statistics, Z at the thesis's tolerances in
     the bulk region of ``hsjax analyze``, the bulk packing fraction and the mean height."""
-    pos = np.asarray(positions, np.float64)
-    batch, n = pos.shape[:2]
-    diam = np.broadcast_to(np.asarray(diameters, np.float64), (batch, n))
-    act = np.ones((batch, n), bool)
-    args = (pos, diam, box, periodic, act)
-    d = float(diam.mean())
+    args, d = tc.batch_args(positions, diameters, box, periodic)
+    pos = args[0]
+    batch = pos.shape[0]
     regions = an.analysis_regions(*args)
     region = np.stack([regions.z_lo, regions.z_hi], axis=1)
     coord = an.coordination_numbers(*args, tolerances=an.THESIS_TOLERANCES, z_range=region)
