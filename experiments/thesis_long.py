@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import thesis_common as tc
 import thesis_sizes
+from make_report import table
 
 HERE = Path(__file__).resolve().parent
 #: The thesis's pour after 4.15e5 passes (Sec. 4.5, C.9 and C.1): median NN gap [d], Z at 1.01 /
@@ -174,6 +175,12 @@ def _figure(cols=1):
     return fig, [fig.add_subplot(1, cols, k + 1) for k in range(cols)]
 
 
+def _save(fig, out: Path, name: str, made: list):
+    fig.tight_layout()
+    fig.savefig(out / name, dpi=120)
+    made.append(name)
+
+
 def figures(result: dict, out: Path) -> list:
     made = []
     runs = result["contacts"]["runs"]
@@ -191,9 +198,7 @@ def figures(result: dict, out: Path) -> list:
         ax.set_ylabel("median nearest-neighbour gap  D_nn/d - 1")
         ax.set_title("Contact closure of the thesis pour (N = 1000)")
         ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(out / "contacts_gap.png", dpi=120)
-        made.append("contacts_gap.png")
+        _save(fig, out, "contacts_gap.png", made)
         fig, axes = _figure(3)
         for ax, t in zip(axes, ("1.01", "1.05", "1.1")):
             for run in runs.values():
@@ -203,9 +208,7 @@ def figures(result: dict, out: Path) -> list:
             ax.set_xlabel("passes")
             ax.set_ylabel(f"Z({t} d)")
         axes[0].legend(fontsize=7)
-        fig.tight_layout()
-        fig.savefig(out / "contacts_z.png", dpi=120)
-        made.append("contacts_z.png")
+        _save(fig, out, "contacts_z.png", made)
     sizes = result["sizes"]
     if sizes["passes"]["rows"]:
         fig, (ax,) = _figure()
@@ -225,9 +228,7 @@ def figures(result: dict, out: Path) -> list:
         ax.set_xlabel("N")
         ax.set_ylabel("plane-growth packing fraction")
         ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(out / "sizes_long.png", dpi=120)
-        made.append("sizes_long.png")
+        _save(fig, out, "sizes_long.png", made)
     return made
 
 
@@ -276,7 +277,7 @@ def markdown(result: dict, fig_prefix: str) -> str:
                  _f(r["coordination_1_05"], 2), r["thesis_mean_height"] if r["thesis_mean_height"] else "–",
                  _f(r["mean_height"]), _passes(r), int((r.get("overlapping_pairs") or {}).get("max") or 0))
                 for r in form["rows"]]
-        L += [tc_table(head, rows), ""]
+        L += [table(head, rows), ""]
         if key == "plateau":
             L += [plateau_sentence(form["rows"], sizes["passes"]["rows"]), ""]
     L += [f"The N = 1000 row is the float32 contact-closure pour below at 400 000 passes (same scene). "
@@ -287,7 +288,7 @@ def markdown(result: dict, fig_prefix: str) -> str:
             L[-1] += f"; `{sizes[key]['command']}` ({sizes[key]['wall_time_s']:.0f} s)"
     L[-1] += "."
     L += ["", "Does the gap to the thesis close with length? Plane growth, thesis minus hsjax:", ""]
-    L += [tc_table(["N", "thesis", "44 000-pass cap", "400 000 passes", "thesis − short", "thesis − long",
+    L += [table(["N", "thesis", "44 000-pass cap", "400 000 passes", "thesis − short", "thesis − long",
                     "fraction closed"],
                    [(g["n"], g["thesis"], f"{g['short']:.3f}", f"{g['long']:.3f}", f"{g['diff_short']:+.3f}",
                      f"{g['diff_long']:+.3f}", "n/a" if g["closed_fraction"] is None else f"{g['closed_fraction']:.2f}")
@@ -303,7 +304,7 @@ def markdown(result: dict, fig_prefix: str) -> str:
         for run in runs.values():
             L += [f"**{run['label']}** (`{run['command']}`, {run['settings']['replicas']} replicas"
                   + (f", {run['wall_time_s']:.0f} s" if run["wall_time_s"] else ", incomplete") + ")", ""]
-            L += [tc_table(["passes", "median gap [d]", "Z(1.01)", "Z(1.05)", "Z(1.10)", "bulk φ", "smallest gap [d]"],
+            L += [table(["passes", "median gap [d]", "Z(1.01)", "Z(1.05)", "Z(1.10)", "bulk φ", "smallest gap [d]"],
                            [(r["passes"], _e(r["median_gap"]), _f(r["z_1.01"], 2), _f(r["z_1.05"], 2),
                              _f(r["z_1.1"], 2), _f(r["bulk_packing_fraction"]), f"{r['min_gap']:.1e}")
                             for r in run["summary"]]), ""]
@@ -340,7 +341,7 @@ def markdown(result: dict, fig_prefix: str) -> str:
                 q = b["not_annealed"][name]
                 rows.append((name, _f(row["phi"]), _f(row["q6_local"]),
                              "yes" if row.get("crystalline") else "no", _f(q["phi"]), _f(q["q6_local"])))
-            L += [tc_table(["measure", "annealed φ", "annealed q6", "crystalline", "not annealed φ",
+            L += [table(["measure", "annealed φ", "annealed q6", "crystalline", "not annealed φ",
                             "not annealed q6"], rows), ""]
             cmp_ = b.get("not_annealed_at_comparison")
             if cmp_:
@@ -362,12 +363,6 @@ def plateau_sentence(plateau_rows, long_rows) -> str:
         text += (f", and the beds were still compacting there: at 400 000 passes plane growth is higher by "
                  f"{min(gains):.3f}-{max(gains):.3f}")
     return text + "."
-
-
-def tc_table(header, rows):
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
-    return "\n".join(lines)
 
 
 def main(argv=None) -> dict:

@@ -37,8 +37,9 @@ Strategies.
 Where each piece lives: the move rules (walls, energy test) in :mod:`hsjax.rules`; the random
 numbers in :mod:`hsjax.draws`; the kernels in :mod:`hsjax.compacted` (packings with a list:
 own-move tests first, neighbours for each member's survivors), :mod:`hsjax.sequential` (the
-batch-minor lockstep kernel: list-free runs, and the reference form of the compacted one) and :mod:`hsjax.checkerboard`; the neighbour lists' allocate,
-build, update and grow in :mod:`hsjax.neighbours`. This module puts them together into a sweep
+batch-minor lockstep kernel: list-free runs, and the reference form of the compacted one) and
+:mod:`hsjax.checkerboard`; the neighbour lists' allocate, build, update and grow in
+:mod:`hsjax.neighbours`. This module puts them together into a sweep
 (:func:`ensemble_sweep`) and the blackjax-style pair (:func:`metropolis`).
 
 The simple O(N^2) reference sweep (``tests/reference_sweep.py``: NumPy, float64, all pairs, no
