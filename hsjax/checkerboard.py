@@ -115,9 +115,9 @@ def checkerboard_sweep_one(scene, cell_capacity: int, member_key, state: Packing
     displacement = params.max_move.astype(dtype) * draws.cube_uniform(
         rng_lib.stream(member_key, sweep, rng_lib.STREAM_TRIAL), n, dtype)
     if scene.thermal and scene.has_gravity:
-        abits = jax.random.bits(rng_lib.stream(member_key, sweep, rng_lib.STREAM_ACCEPT), (n,), jnp.uint32)
+        abits = rng_lib.bits(rng_lib.stream(member_key, sweep, rng_lib.STREAM_ACCEPT), (n,))
         threshold = -params.temperature * draws.log_uniform(abits, dtype)
-    tie = jax.random.bits(rng_lib.stream(member_key, sweep, rng_lib.STREAM_CELL_ORDER), (n,), jnp.uint32)
+    tie = rng_lib.bits(rng_lib.stream(member_key, sweep, rng_lib.STREAM_CELL_ORDER), (n,))
 
     def cell_coords(x):
         shifted = x - shift

@@ -32,8 +32,8 @@ def cube_uniform(key, n, dtype):
     move, is finer than float32 spacing of the coordinates themselves); float64: 32 bits each.
     """
     if dtype == jnp.float64:
-        return uniform_symmetric(jax.random.bits(key, (n, 3), jnp.uint32), dtype)
-    words = jax.random.bits(key, (n, 2), jnp.uint32)
+        return uniform_symmetric(rng_lib.bits(key, (n, 3)), dtype)
+    words = rng_lib.bits(key, (n, 2))
     a, b = words[:, 0], words[:, 1]
     shift = jnp.uint32(11)
     x = jax.lax.shift_right_logical(a, shift)
@@ -85,7 +85,7 @@ def trial_draws(scene, member_key, sweep, max_move):
         rng_lib.stream(member_key, sweep, rng_lib.STREAM_TRIAL), n, dtype)
     displacement = rounded(displacement, sweep)
     if scene.thermal and scene.has_gravity:
-        abits = jax.random.bits(rng_lib.stream(member_key, sweep, rng_lib.STREAM_ACCEPT), (n,), jnp.uint32)
+        abits = rng_lib.bits(rng_lib.stream(member_key, sweep, rng_lib.STREAM_ACCEPT), (n,))
         log_u = log_uniform(abits, dtype)
     else:
         log_u = jnp.zeros((n,), dtype)

@@ -30,6 +30,8 @@ __all__ = [
     "key_to_data",
     "data_to_key",
     "numpy_generator",
+    "threefry2x32",
+    "bits",
 ]
 
 STREAM_ORDER, STREAM_TRIAL, STREAM_ACCEPT, STREAM_SHIFT, STREAM_COLOUR, STREAM_CELL_ORDER = range(6)
@@ -76,6 +78,52 @@ def numpy_generator(key) -> np.random.Generator:
     return np.random.default_rng([int(v) for v in data])
 
 
+_THREEFRY_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
+
+
+def threefry2x32(key0, key1, count_hi, count_lo):
+    """The Threefry-2x32 block cipher, 20 rounds (Salmon et al. 2011): ``(out0, out1)`` uint32.
+
+    Written with plain uint32 adds, rotations and XORs so that XLA:CPU fuses the 20 rounds into
+    one vectorised loop; the same function as JAX's ``threefry2x32`` primitive, whose lowering ran
+    3-4x slower on XLA:CPU for a vector of 1000 blocks (``experiments/profile_draws.py`` times both;
+    ``tests/test_metropolis.py`` checks the bits against ``jax.random.bits``).
+    """
+    def rotl(x, r):
+        return jax.lax.shift_left(x, jnp.uint32(r)) | jax.lax.shift_right_logical(x, jnp.uint32(32 - r))
+
+    key2 = key0 ^ key1 ^ jnp.uint32(0x1BD11BDA)
+    schedule = (key0, key1, key2)
+    x0 = count_hi + key0
+    x1 = count_lo + key1
+    for block in range(5):
+        for r in _THREEFRY_ROTATIONS[block % 2]:
+            x0 = x0 + x1
+            x1 = rotl(x1, r) ^ x0
+        x0 = x0 + schedule[(block + 1) % 3]
+        x1 = x1 + schedule[(block + 2) % 3] + jnp.uint32(block + 1)
+    return x0, x1
+
+
+def bits(key, shape) -> jax.Array:
+    """uint32 random bits of ``shape``: bit for bit ``jax.random.bits(key, shape, jnp.uint32)``
+    with JAX's default (partitionable) Threefry layout, computed by :func:`threefry2x32`.
+
+    Word ``i`` of the flattened array is ``out0 ^ out1`` of the block whose counter is the 64-bit
+    index ``i`` (high word 0 below 2^32 words). The streams therefore do not depend on the
+    ``jax_threefry_partitionable`` setting of the calling program. Keys of another PRNG
+    implementation fall back to ``jax.random.bits``.
+    """
+    shape = tuple(int(s) for s in shape)
+    size = int(np.prod(shape, dtype=np.int64))
+    if size >= 2**32 or "threefry" not in str(jax.random.key_impl(key)):
+        return jax.random.bits(key, shape, jnp.uint32)
+    data = jax.random.key_data(key)
+    index = jax.lax.iota(jnp.uint32, size)
+    out0, out1 = threefry2x32(data[0], data[1], jnp.zeros_like(index), index)
+    return (out0 ^ out1).reshape(shape)
+
+
 def permutation(key, n: int) -> jax.Array:
     """A uniform random permutation of ``0..n-1`` (int32), fast on CPU.
 
@@ -94,8 +142,8 @@ def permutation(key, n: int) -> jax.Array:
     iota = jnp.arange(n, dtype=jnp.uint32)
     result = jnp.arange(n, dtype=jnp.int32)
     for r in range(rounds):
-        bits = jax.random.bits(jax.random.fold_in(key, r), (n,), jnp.uint32)
-        packed = (bits & ~low_mask) | iota
+        random = bits(jax.random.fold_in(key, r), (n,))
+        packed = (random & ~low_mask) | iota
         positions = (jnp.sort(packed) & low_mask).astype(jnp.int32)
         result = result[positions]
     return result

@@ -195,6 +195,32 @@ def test_permutation_is_uniform():
     assert np.array_equal(np.sort(big), np.arange(1000))
 
 
+def test_own_threefry_bits_are_jax_bits():
+    """rng.bits (the 20-round Threefry written as plain uint32 vector code) gives bit for bit what
+    jax.random.bits gives with JAX's default partitionable layout, eager and jitted, for odd,
+    multi-axis and empty shapes; and it does not change when a program turns that layout off."""
+    for seed in (0, 7, 2**31 + 5):
+        key = rng_lib.stream(jax.random.key(seed), 123, rng_lib.STREAM_TRIAL)
+        for shape in [(1,), (7,), (1000,), (1000, 2), (333, 3), (3, 5, 7), (0,)]:
+            with jax.threefry_partitionable(True):
+                expected = np.asarray(jax.random.bits(key, shape, jnp.uint32))
+            own = np.asarray(rng_lib.bits(key, shape))
+            assert own.dtype == np.uint32 and own.shape == shape
+            assert np.array_equal(own, expected), (seed, shape)
+        jitted = np.asarray(jax.jit(lambda k: rng_lib.bits(k, (1000, 2)))(key))
+        assert np.array_equal(jitted, np.asarray(rng_lib.bits(key, (1000, 2))))
+        with jax.threefry_partitionable(False):
+            legacy_layout = np.asarray(jax.random.bits(key, (999,), jnp.uint32))
+            unchanged = np.asarray(rng_lib.bits(key, (999,)))
+        assert np.array_equal(unchanged, np.asarray(rng_lib.bits(key, (999,))))
+        assert not np.array_equal(legacy_layout, unchanged)  # the flag does change JAX's own bits
+    # the own cipher is what runs (not a fallback to JAX's primitive)
+    assert "threefry2x32" not in str(jax.make_jaxpr(lambda k: rng_lib.bits(k, (8,)))(jax.random.key(0)))
+    # a key of another implementation falls back to jax.random.bits
+    rbg = jax.random.key(3, impl="rbg")
+    assert np.array_equal(np.asarray(rng_lib.bits(rbg, (10,))), np.asarray(jax.random.bits(rbg, (10,), jnp.uint32)))
+
+
 @pytest.mark.parametrize("poly", [False, True], ids=["mono", "padded_poly"])
 def test_all_pairs_kernel_equals_verlet_kernel_bit_for_bit(poly):
     """The list-free kernel and the Verlet-list kernel make the same decisions on the same random
