@@ -27,9 +27,11 @@ def _count(text, name):
 def test_athermal_scene_draws_no_acceptance_random_numbers():
     cold = _sweep_jaxpr(thesis_scene(n=64, box=(3.0, 3.0, 5.0)))
     hot = _sweep_jaxpr(thesis_scene(n=64, box=(3.0, 3.0, 5.0), temperature=0.5))
-    # random bits: the visiting order (sort rounds) and trial moves; the hot scene adds one draw
-    # per member for the acceptance test and a log.
-    assert _count(hot, "random_bits") == _count(cold, "random_bits") + 1
+    # random bits (hsjax.rng.bits reads each draw's key once, random_unwrap): the visiting order
+    # (sort rounds) and trial moves; the hot scene adds one draw per member for the acceptance test
+    # and a log.
+    assert _count(cold, "random_unwrap") >= 2
+    assert _count(hot, "random_unwrap") == _count(cold, "random_unwrap") + 1
     assert _count(cold, "log") == 0 and _count(hot, "log") >= 1
 
 
@@ -38,7 +40,7 @@ def test_scene_without_gravity_compiles_no_gravity():
     without = _sweep_jaxpr(Scene.create(64, (3.0, 3.0, 5.0), 0.3, gravity=False, temperature=0.5))
     # the gravity term multiplies by the per-sphere weights and gravity strength and reduces the
     # energy change; without gravity there is no weight table, no energy and no acceptance draw.
-    assert _count(without, "random_bits") == _count(with_g, "random_bits") - 1
+    assert _count(without, "random_unwrap") == _count(with_g, "random_unwrap") - 1
     assert _count(without, "mul") < _count(with_g, "mul")
     assert "log" not in without.split()
 
