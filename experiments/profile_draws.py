@@ -9,7 +9,8 @@ diagnostics) in two builds that differ only in how uint32 random bits are made:
 * ``hsjax.rng.bits``: the same cipher and counter layout written as plain uint32 vector code
   (the default).
 
-Both must end bit-identical (checked before timing). Also times the draws alone inside a scan (the
+Both must end bit-identical, and the bed the chunk ends with must have no overlapping pair and no
+centre outside the walls in a float64 recheck (both checked before timing). Also times the draws alone inside a scan (the
 visiting order: two sort rounds; the trial displacements), with each way of making the bits.
 Rounds alternate so that load changes hit both alike; medians are printed. Compilation excluded.
 
@@ -95,6 +96,11 @@ def main(argv=None):
         for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
             if not np.array_equal(np.asarray(x), np.asarray(y)):
                 raise SystemExit(f"{what}: the two ways of making bits disagree")
+    # the timed chunk's beds, rechecked in float64: no overlap, no centre outside the walls
+    for member in np.asarray(results[("chunk", "hsjax.rng.bits")].positions):
+        report = initial.check_configuration(scene, member)
+        if report["overlaps"] or report["outside"] or report["nonfinite"]:
+            raise SystemExit(f"the chunk's bed is not valid: {report}")
     times = {key: [] for key in calls}
     for _ in range(args.rounds):
         for key, (fn, a) in calls.items():
@@ -110,7 +116,8 @@ def main(argv=None):
             print(f"{what:16s} {label:16s} {1e6 * med:8.1f} us/sweep  {base / med:5.2f}x", flush=True)
     chunk_rows = [r for r in rows if r["what"] == "chunk"]
     print(f"B = {args.members}: trial moves/s {args.members * scene.num_spheres / (chunk_rows[0]['us_per_sweep'] * 1e-6):.3g}"
-          f" -> {args.members * scene.num_spheres / (chunk_rows[1]['us_per_sweep'] * 1e-6):.3g}; positions bit-identical")
+          f" -> {args.members * scene.num_spheres / (chunk_rows[1]['us_per_sweep'] * 1e-6):.3g}; positions bit-identical, "
+          "0 overlaps (float64)")
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     meta = dict(machine=platform.machine(), cpus=os.cpu_count(), load=load, jax=jax.__version__,
                 settle=args.settle, chunk=args.chunk, rounds=args.rounds, members=args.members)
