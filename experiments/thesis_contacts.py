@@ -21,6 +21,15 @@ one, so an interrupted run keeps every record it made; the beds of each record p
 as ``beds_<passes>.npz``. At the end the full thesis tables of
 ``thesis_pour.py`` are computed on the final beds.
 
+``--resume`` continues an interrupted study from its run folder's latest checkpoint (the same
+command line plus ``--resume``; the settings, seed and scene must be those of
+``thesis_contacts.json``). The pour continues bit-identically (:func:`hsjax.jobs.resume`); the
+records up to the checkpoint are kept, those the interrupted process made after it are made
+again from the same beds, and a record point that falls on the checkpoint itself is taken from
+the checkpoint's positions (the job saves before it calls the record hook, so a process killed
+between the two lost it). A record's ``wall_s`` after a resume is the checkpoint's booked pour
+seconds (insertion included) plus this process's seconds since it started.
+
 Three causes of a slower closure than the thesis's can be separated:
 
 * ``--float64``: the sampler in float64. float32 positions near z = 1.5 in resolve about 1e-7 in
@@ -44,10 +53,12 @@ Usage::
     python3 experiments/thesis_contacts.py --replicas 8 --out results/thesis_long/contacts_f32
     python3 experiments/thesis_contacts.py --float64 --out results/thesis_long/contacts_f64
     python3 experiments/thesis_contacts.py --order fixed-last --out results/thesis_long/contacts_fixed_last
+    python3 experiments/thesis_contacts.py --replicas 8 --out results/thesis_long/contacts_f32 --resume
 """
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -55,7 +66,8 @@ import numpy as np
 import thesis_common as tc
 
 from hsjax import analysis as an
-from hsjax import draws, jobs, outputs
+from hsjax import checkpoint as ckpt_lib
+from hsjax import draws, io, jobs, outputs
 from hsjax import rng as rng_lib
 from hsjax.config import InitSpec, ProtocolSpec, RunSpec
 from hsjax.scene import thesis_scene
@@ -79,6 +91,8 @@ def parser():
     p.add_argument("--float64", action="store_true", help="run the sampler in float64")
     p.add_argument("--n", type=int, default=1000, help="spheres (the thesis: 1000; smaller for tests)")
     p.add_argument("--floor", type=float, default=3.0, help="floor side [in] (the thesis: 3.0)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted study in --out from its latest checkpoint (same settings)")
     return p
 
 
@@ -221,6 +235,38 @@ def main(argv=None) -> dict:
         jax.config.update("jax_enable_x64", x64)
 
 
+def scene_record(scene) -> dict:
+    """The scene fields ``thesis_contacts.json`` stores (and a resume checks)."""
+    return {"n": scene.num_spheres, "box": [float(v) for v in np.asarray(scene.box, np.float64)],
+            "diameter": float(np.asarray(scene.diameters, np.float64)[0]), "max_move": float(scene.max_move),
+            "dtype": scene.dtype}
+
+
+def resumable(out: Path, folder: Path, s: dict, seed: int, scene) -> dict:
+    """What a resumed study continues from: ``{"records", "done", "wall", "positions"}``, the
+    stored records up to the checkpoint, its pass count, booked seconds and (B, N, 3) positions.
+    Exits with a message naming what differs when ``out`` holds another study (or none)."""
+    path = out / "thesis_contacts.json"
+    if not path.is_file():
+        raise SystemExit(f"resume: {path} not found; start the study without --resume")
+    stored = json.loads(path.read_text())
+    # compared as stored: through the same JSON writer
+    mine = json.loads(io.dumps({"settings": s, "seed": int(seed), "scene": scene_record(scene)}))
+    for key, value in mine.items():
+        if stored.get(key) != value:
+            raise SystemExit(f"resume: {path} was made with other {key} ({stored.get(key)!r}); this command "
+                             f"gives {value!r}")
+    try:
+        tree, meta = ckpt_lib.Checkpointer(jobs.checkpoint_folder(folder)).restore()
+    except ckpt_lib.CheckpointError as exc:
+        raise SystemExit(f"resume: no checkpoint to continue from in {folder} ({exc})") from None
+    done = int(meta["done"])
+    records = [r for r in stored.get("records", []) if int(r["passes"]) <= done]
+    wall = float(meta.get("wall", 0.0)) + float(meta.get("init_seconds", 0.0))
+    return {"records": records, "done": done, "wall": wall,
+            "positions": np.asarray(tree["ensemble"]["state"]["positions"], np.float64)}
+
+
 def _study(args, s) -> dict:
     timer = tc.Timer()
     scene = thesis_scene(n=int(args.n), box=(float(args.floor), float(args.floor), 5.0), dtype=s["dtype"])
@@ -230,43 +276,59 @@ def _study(args, s) -> dict:
                     | {min(int(np.ceil(v / s["chunk"])) * s["chunk"], s["max_passes"]) for v in s["extra_points"]})
     diam = np.asarray(scene.diameters, np.float64)
     box = np.asarray(scene.box, np.float64)
+    folder = tc.run_folder(out, "thesis_contacts")
     records, pending = [], list(points)
     started = time.perf_counter()
+    wall_before = 0.0  # seconds booked before this process (a resumed study)
     payload = {}
 
     def write(final=None):
         payload.update(
             study="thesis_contacts", form=tc.form_label(args.reduced, s, REDUCED, FULL), settings=s,
-            scene={"n": scene.num_spheres, "box": box, "diameter": float(diam[0]),
-                   "max_move": float(scene.max_move), "dtype": scene.dtype},
-            seed=args.seed, record_points=points, records=records, summary=summarise_records(records),
-            machine=tc.machine_info(), command=tc.command_line(), run_folder=str(folder))
+            scene=scene_record(scene), seed=args.seed, record_points=points, records=records,
+            summary=summarise_records(records), machine=tc.machine_info(), command=tc.command_line(),
+            run_folder=str(folder))
         if final is not None:
             payload.update(final)
         tc.write_json(out, "thesis_contacts.json", payload)
+
+    def take_record(passes, positions):
+        # the beds themselves, for any later analysis (git-ignored arrays)
+        np.savez(out / f"beds_{int(passes)}.npz", positions=positions, diameters=diam, box=box,
+                 periodic=np.asarray(scene.periodic), passes=int(passes))
+        records.append({"passes": int(passes), "wall_s": wall_before + time.perf_counter() - started,
+                        "replicas": closure_metrics(positions, diam, box, scene.periodic)})
+        last = records[-1]["replicas"]
+        print(f"thesis_contacts: {passes:>7d} passes, median gap "
+              f"{np.median([r['median_gap'] for r in last]):.3e} d, Z(1.01) "
+              f"{np.mean([r['z']['1.01'] for r in last]):.3f}", flush=True)
+        write()
 
     def hook(job):
         if pending and job.done >= pending[0]:
             while pending and job.done >= pending[0]:
                 pending.pop(0)
-            pos = np.asarray(job.ens.state.positions, np.float64)
-            # the beds themselves, for any later analysis (git-ignored arrays)
-            np.savez(out / f"beds_{int(job.done)}.npz", positions=pos, diameters=diam, box=box,
-                     periodic=np.asarray(scene.periodic), passes=int(job.done))
-            records.append({"passes": int(job.done), "wall_s": time.perf_counter() - started,
-                            "replicas": closure_metrics(pos, diam, box, scene.periodic)})
-            last = records[-1]["replicas"]
-            print(f"thesis_contacts: {job.done:>7d} passes, median gap "
-                  f"{np.median([r['median_gap'] for r in last]):.3e} d, Z(1.01) "
-                  f"{np.mean([r['z']['1.01'] for r in last]):.3f}", flush=True)
-            write()
+            take_record(job.done, np.asarray(job.ens.state.positions, np.float64))
 
-    folder = tc.run_folder(out, "thesis_contacts")
+    if args.resume:
+        previous = resumable(out, folder, s, args.seed, scene)
+        records[:] = previous["records"]
+        wall_before = previous["wall"]
+        pending[:] = [p for p in points if p > previous["done"]]
+        recorded = {int(r["passes"]) for r in records}
+        if previous["done"] in points and previous["done"] not in recorded:
+            take_record(previous["done"], previous["positions"])
+        print(f"thesis_contacts: resuming at {previous['done']} passes with {len(records)} records", flush=True)
+
     pour = ProtocolSpec("pour", {"criterion": "passes", "max_sweeps": int(s["max_passes"]), "chunk": int(s["chunk"])})
     spec = RunSpec(scene=scene, init=InitSpec("random", {}), protocols=[pour], seed=int(args.seed),
                    replicas=int(s["replicas"]))
-    summary = jobs.execute(spec, str(folder), progress=False, overwrite=True, chunk_hook=hook,
-                           checkpoint_every=int(s["checkpoint_every"]))
+    if args.resume:
+        summary = jobs.resume(str(folder), spec, progress=False, chunk_hook=hook,
+                              checkpoint_every=int(s["checkpoint_every"]))
+    else:
+        summary = jobs.execute(spec, str(folder), progress=False, overwrite=True, chunk_hook=hook,
+                               checkpoint_every=int(s["checkpoint_every"]))
     pour_s = time.perf_counter() - started
     final = np.asarray(outputs.read_final(folder / "final.npz")["positions"], np.float64)
     tables = tc.thesis_tables(final, diam, box, scene.periodic, nn_bin_width=2e-6, spherical=False)

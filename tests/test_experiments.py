@@ -313,6 +313,46 @@ def test_contact_closure_study(tmp_path):
     assert data["slope"]["all"]["points"] == 4
 
 
+def test_contact_closure_study_resumes(tmp_path, monkeypatch):
+    """A study killed after its checkpoint at 200 passes and run again with --resume ends with the
+    uninterrupted study's records (every record point, the same gaps) and final beds, bit for bit:
+    the record at the checkpoint itself (lost when the process died before its hook ran) is
+    taken from the checkpoint, the one made after it again."""
+    from hsjax import outputs
+
+    def command(max_passes=400):
+        return ["--n", "40", "--floor", "1.2", "--replicas", "1", "--max-passes", str(max_passes), "--first", "100",
+                "--checkpoints", "3", "--chunk", "100", "--checkpoint-every", "200"]
+
+    args = command()
+    whole = thesis_contacts.main(args + ["--out", str(tmp_path / "whole")])
+    assert whole["record_points"] == [100, 200, 400]
+
+    execute = thesis_contacts.jobs.execute
+
+    def killed_at_checkpoint(*a, chunk_hook, **kw):
+        def hook(job):
+            if job.done >= 200:  # the checkpoint at 200 is saved; die before recording it
+                raise KeyboardInterrupt
+            chunk_hook(job)
+        return execute(*a, chunk_hook=hook, **kw)
+
+    cut = tmp_path / "cut"
+    monkeypatch.setattr(thesis_contacts.jobs, "execute", killed_at_checkpoint)
+    with pytest.raises(KeyboardInterrupt):
+        thesis_contacts.main(args + ["--out", str(cut)])
+    monkeypatch.undo()
+    assert [r["passes"] for r in json.loads((cut / "thesis_contacts.json").read_text())["records"]] == [100]
+    with pytest.raises(SystemExit, match="max_passes"):  # other settings: refused, naming them
+        thesis_contacts.main(command(800) + ["--out", str(cut), "--resume"])
+    resumed = thesis_contacts.main(args + ["--out", str(cut), "--resume"])
+    strip = lambda recs: [{k: v for k, v in r.items() if k != "wall_s"} for r in recs]  # noqa: E731
+    assert strip(resumed["records"]) == strip(whole["records"])
+    assert resumed["overlaps_float64"] == whole["overlaps_float64"] == [0]
+    final = [outputs.read_final(d / "runs" / "thesis_contacts" / "final.npz")["positions"] for d in (tmp_path / "whole", cut)]
+    assert np.array_equal(final[0], final[1])
+
+
 @pytest.mark.slow
 def test_thesis_length_chain_in_miniature(tmp_path):
     """The thesis-length runs in miniature, each by its script, then thesis_long.py and
