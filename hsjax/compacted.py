@@ -78,41 +78,42 @@ def compacted_sweep(scene, order, displacement, log_u, positions, active, neighb
     sphere = jnp.full((n,), n, jnp.int32).at[slot].set(order.astype(jnp.int32), mode="drop")
     target = jnp.zeros((n, 3), dtype).at[slot].set(trial, mode="drop")
 
-    flat = jnp.concatenate([positions, jnp.full((1, 3), jnp.nan, dtype)]).reshape(-1)
+    # Coordinates as rows x, y, z (3, N + 1), the padding column N NaN (its distance test is
+    # False). A block's neighbours are then three runs of 32 gathered from contiguous rows: 1.1-1.25x
+    # faster per sweep on XLA:CPU than gathering 3 x 32 scattered scalars from (N, 3) storage.
+    coords = jnp.concatenate([positions.T, jnp.full((3, 1), jnp.nan, dtype)], axis=1)
     nbr_pad = jnp.concatenate([neighbours, jnp.full((1, num_neighbours), n, jnp.int32)])
-    axis3 = jnp.arange(3, dtype=jnp.int32)
     contact2 = None
     if poly:
         diam_pad = jnp.concatenate([diameters.astype(dtype), jnp.zeros((1,), dtype)])
     else:
         contact2 = contact_squared(diameters[0].astype(dtype), dtype)
 
-    periodic_sides = (side, inverse_side) if any_periodic else None
+    periodic_sides = (side[:, None], inverse_side[:, None]) if any_periodic else None
 
     def close(a, b, d_a, d_b):
-        """(…,) bool: centres a and b (…, 3) strictly closer than contact."""
-        return inside_contact(a, b, coordinate_axis=-1, periodic_sides=periodic_sides,
+        """(M,) bool: centre a (3, 1) strictly closer than contact to each of b (3, M)."""
+        return inside_contact(a, b, coordinate_axis=0, periodic_sides=periodic_sides,
                               contact=0.5 * (d_a + d_b) if poly else None, mono_contact2=contact2)
 
     # 3. Neighbour tests of the survivors, one per loop step.
     def body(s, carry):
-        flat, accepted = carry
+        coords, accepted = carry
         i = sphere[s]
-        t = target[s]
+        t = target[s][:, None]
         row = jax.lax.dynamic_index_in_dim(nbr_pad, i, keepdims=False)
         d_i = diam_pad[i] if poly else None
         overlap = jnp.zeros((), bool)
         for lo_k in range(0, num_neighbours, GATHER_BLOCK):
             nb = row[lo_k:lo_k + GATHER_BLOCK]
-            others = flat[3 * nb[:, None] + axis3[None, :]]
-            overlap |= jnp.any(close(t[None], others, d_i, diam_pad[nb] if poly else None))
+            overlap |= jnp.any(close(t, coords[:, nb], d_i, diam_pad[nb] if poly else None))
         ok = ~overlap
-        current = jax.lax.dynamic_slice_in_dim(flat, 3 * i, 3)
-        flat = jax.lax.dynamic_update_slice_in_dim(flat, jnp.where(ok, t, current), 3 * i, axis=0)
-        return flat, accepted + ok.astype(jnp.int32)
+        current = jax.lax.dynamic_slice_in_dim(coords, i, 1, axis=1)
+        coords = jax.lax.dynamic_update_slice_in_dim(coords, jnp.where(ok, t, current), i, axis=1)
+        return coords, accepted + ok.astype(jnp.int32)
 
-    flat, accepted = jax.lax.fori_loop(0, count, body, (flat, jnp.zeros((), jnp.int32)))
-    return flat[: 3 * n].reshape(n, 3), accepted
+    coords, accepted = jax.lax.fori_loop(0, count, body, (coords, jnp.zeros((), jnp.int32)))
+    return coords[:, :n].T, accepted
 
 
 def compacted_ensemble(scene, order, displacement, log_u, positions, active, neighbours, diameters, weights,
