@@ -206,6 +206,7 @@ def test_plan_refuses_bad_input_before_compiling(tmp_path, capsys):
         assert code == 2 and err.count("\n") == 1 and err.startswith("hsjax: error:") and words in err, (argv, err)
 
 
+@pytest.mark.slow  # a statistical check of the plan (25 s); test_plan_predicts_the_error_of_a_pour stays
 def test_plan_charges_the_spread_of_members_that_never_mix():
     """An athermal bed never leaves its packing: its members' mean heights differ by far more than
     their own sampling explains, and no sampling length shrinks that spread. The plan must price

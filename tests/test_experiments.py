@@ -254,6 +254,7 @@ def test_fixed_last_order_is_the_thesis_order():
     assert thesis_contacts.record_points(100, 800, 4, 100) == [100, 200, 400, 800]
 
 
+@pytest.mark.slow  # an option of the thesis-length study (21 s); test_fixed_last_order_is_the_thesis_order stays
 def test_fixed_last_order_reaches_the_pour_kernel(tmp_path, monkeypatch, x64):
     """The experiment's order replaces the library's in every kernel of a pour: a pour run by the
     job runner under it equals, bit for bit, the float64 reference sweep fed the same order."""

@@ -84,6 +84,7 @@ with open(out + ".json", "w") as f:
 """
 
 
+@pytest.mark.slow  # two devices in a subprocess (34 s); the default suite keeps tests/test_cores.py on two devices
 def test_two_devices_run_the_systems_in_turn_bit_identically(grouped, tmp_path):
     """With several devices and no ``workers``, the systems run one after the other, each one's
     replicas split over the devices (no threads, no replica blocks): the threaded scan's bits."""
@@ -252,6 +253,8 @@ KILL_ARGS = ["scan", "--systems", "40:0.3,150:0.2", "--box", *map(str, BOX), "--
 KILL_EVERY = 1000
 
 
+@pytest.mark.slow  # (46 s) the default suite keeps the in-process interruption of a grouped scan
+# (test_interrupted_grouped_scan_resumes_bit_identically) and kill -9 of one run (tests/test_checkpoint.py)
 def test_killed_grouped_scan_loses_at_most_one_interval_per_job(tmp_path):
     """``hsjax scan --layout grouped`` killed with SIGKILL while its jobs run in two threads: every
     job's last checkpoint is at most one interval behind the last chunk it finished, and

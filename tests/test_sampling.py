@@ -99,7 +99,9 @@ def _same(a, b):
 DRAWS = [(12, None), (4, None), (2, 3), (6, 3)]
 
 
-@pytest.mark.parametrize("kind", ["all pairs", "verlet + monitor", "float64 polydisperse"])
+# float64 polydisperse (18 s) goes behind the marker; the two others keep draw-ahead bit-identity in the default suite
+@pytest.mark.parametrize("kind", ["all pairs", "verlet + monitor",
+                                  pytest.param("float64 polydisperse", marks=pytest.mark.slow)])
 def test_draw_ahead_is_bit_identical(x64, kind):
     """Chunks with random numbers drawn ahead, with and without records, equal the chunk drawing in
     each sweep (the simple path), and the records are the positions after every E-th sweep. Every

@@ -113,7 +113,8 @@ def test_anneal_two_schedules_then_analyze_per_schedule(tmp_path):
     assert all(b["quantities"]["mean_height"]["n"] == 2 for b in blocks)
 
 
-@pytest.mark.parametrize("layout, replicas", [("padded", 2), ("grouped", 1)])
+# the padded layout (28 s) goes behind the marker: tests/test_studies.py keeps padded scans in the default suite
+@pytest.mark.parametrize("layout, replicas", [pytest.param("padded", 2, marks=pytest.mark.slow), ("grouped", 1)])
 def test_scan_then_analyze_per_system_with_own_diameters(tmp_path, layout, replicas):
     """Both layouts; the grouped one with a single replica per system, where no statistic over
     replicas is defined: every command still ends cleanly and says why."""
