@@ -331,16 +331,19 @@ def test_contact_closure_study_resumes(tmp_path, monkeypatch):
 
     execute = thesis_contacts.jobs.execute
 
+    class Killed(Exception):
+        pass
+
     def killed_at_checkpoint(*a, chunk_hook, **kw):
         def hook(job):
             if job.done >= 200:  # the checkpoint at 200 is saved; die before recording it
-                raise KeyboardInterrupt
+                raise Killed
             chunk_hook(job)
         return execute(*a, chunk_hook=hook, **kw)
 
     cut = tmp_path / "cut"
     monkeypatch.setattr(thesis_contacts.jobs, "execute", killed_at_checkpoint)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(Killed):
         thesis_contacts.main(args + ["--out", str(cut)])
     monkeypatch.undo()
     assert [r["passes"] for r in json.loads((cut / "thesis_contacts.json").read_text())["records"]] == [100]
