@@ -31,10 +31,44 @@ import jax.numpy as jnp
 from . import space
 from .rules import contact_squared, inside_contact, own_move_tests
 
-__all__ = ["GATHER_BLOCK", "compacted_sweep", "compacted_ensemble"]
+__all__ = ["GATHER_BLOCK", "survivors", "compacted_sweep", "compacted_ensemble"]
 
 #: Neighbours gathered per block (XLA:CPU's gather fusion slows per element past ~100 elements).
 GATHER_BLOCK = 32
+
+
+def survivors(scene, order, displacement, log_u, positions, active, diameters, weights, params):
+    """Steps 1 and 2 of the compacted sweep of ONE packing: the own-move tests of every visit,
+    then the visits that pass them, in visiting order.
+
+    Args: as :func:`compacted_sweep` (no list needed).
+
+    Returns:
+        ``(count () int32, sphere (N,) int32, target (N, 3) [length])``: the first ``count`` slots
+        hold the surviving visits' spheres and trial positions (the rest is never read).
+    """
+    n = positions.shape[0]
+    dtype = positions.dtype
+    side, inverse_side = space.periodic_sides(scene.box, scene.periodic, dtype)
+
+    # 1. Own-move tests of every visit (positions are those of the sweep's start).
+    old = positions[order]
+    trial = old + displacement
+    if any(scene.periodic):
+        trial = space.wrap_kernel(trial, side, inverse_side)
+    threshold = None
+    if scene.thermal and scene.has_gravity:
+        threshold = -params.temperature * log_u
+    passes = own_move_tests(scene, old, trial, diameters[order], weights[order], threshold,
+                            params.gravity_strength)
+    passes &= active[order] & ~params.frozen
+
+    # 2. Stable compaction of the survivors (slots past the count are never read).
+    count = jnp.sum(passes, dtype=jnp.int32)
+    slot = jnp.where(passes, jnp.cumsum(passes, dtype=jnp.int32) - 1, n)  # n: dropped
+    sphere = jnp.full((n,), n, jnp.int32).at[slot].set(order.astype(jnp.int32), mode="drop")
+    target = jnp.zeros((n, 3), dtype).at[slot].set(trial, mode="drop")
+    return count, sphere, target
 
 
 def compacted_sweep(scene, order, displacement, log_u, positions, active, neighbours, diameters,
@@ -59,28 +93,12 @@ def compacted_sweep(scene, order, displacement, log_u, positions, active, neighb
     side, inverse_side = space.periodic_sides(scene.box, scene.periodic, dtype)
     any_periodic = any(scene.periodic)
     poly = not scene.monodisperse
-
-    # 1. Own-move tests of every visit (positions are those of the sweep's start).
-    old = positions[order]
-    trial = old + displacement
-    if any_periodic:
-        trial = space.wrap_kernel(trial, side, inverse_side)
-    threshold = None
-    if scene.thermal and scene.has_gravity:
-        threshold = -params.temperature * log_u
-    passes = own_move_tests(scene, old, trial, diameters[order], weights[order], threshold,
-                            params.gravity_strength)
-    passes &= active[order] & ~params.frozen
-
-    # 2. Stable compaction of the survivors (slots past the count are never read).
-    count = jnp.sum(passes, dtype=jnp.int32)
-    slot = jnp.where(passes, jnp.cumsum(passes, dtype=jnp.int32) - 1, n)  # n: dropped
-    sphere = jnp.full((n,), n, jnp.int32).at[slot].set(order.astype(jnp.int32), mode="drop")
-    target = jnp.zeros((n, 3), dtype).at[slot].set(trial, mode="drop")
+    count, sphere, target = survivors(scene, order, displacement, log_u, positions, active, diameters,
+                                      weights, params)
 
     # Coordinates as rows x, y, z (3, N + 1), the padding column N NaN (its distance test is
-    # False). A block's neighbours are then three runs of 32 gathered from contiguous rows: 1.1-1.25x
-    # faster per sweep on XLA:CPU than gathering 3 x 32 scattered scalars from (N, 3) storage.
+    # False): a block's neighbours are then three runs gathered from contiguous rows, which
+    # XLA:CPU does faster than 3 x 32 scattered scalars of (N, 3) storage (docs/speed.md).
     coords = jnp.concatenate([positions.T, jnp.full((3, 1), jnp.nan, dtype)], axis=1)
     nbr_pad = jnp.concatenate([neighbours, jnp.full((1, num_neighbours), n, jnp.int32)])
     contact2 = None
