@@ -28,10 +28,10 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from profile_common import check_beds, settled_thesis_chunk, traced_with
 
-from hsjax import draws, initial, run
+from hsjax import draws
 from hsjax import rng as rng_lib
-from hsjax.scene import thesis_scene
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 OWN_BITS = rng_lib.bits
@@ -39,17 +39,6 @@ OWN_BITS = rng_lib.bits
 
 def jax_bits(key, shape):
     return jax.random.bits(key, tuple(shape), jnp.uint32)
-
-
-def traced_with(bits, fn):
-    """``fn`` jitted, traced while ``hsjax.rng.bits`` is ``bits`` (restored after tracing)."""
-    def wrapped(*args):
-        rng_lib.bits = bits
-        try:
-            return fn(*args)
-        finally:
-            rng_lib.bits = OWN_BITS
-    return jax.jit(wrapped)
 
 
 def main(argv=None):
@@ -63,16 +52,7 @@ def main(argv=None):
     for name in ("settle", "chunk", "rounds", "members"):
         if getattr(args, name) < 1:
             parser.error(f"--{name}: expected an integer >= 1, got {getattr(args, name)}")
-    scene = thesis_scene()
-    starts = np.stack([np.asarray(initial.random_insertion(scene, k)) for k in range(args.members)])
-    ens = run.run_sweeps(run.make_ensemble(scene, starts, seed=0), args.settle, chunk=500).ensemble
-    table = run.member_table(ens, args.chunk)
-
-    def chunk(state):
-        return run.chunk_body(scene, ens.order_key, ens.member_keys, state, table, ens.diameters, ens.weights,
-                              None, jnp.int32(0), spec=ens.spec, cell_capacity=ens.cell_capacity,
-                              independent_orders=ens.independent_orders, monitor=None)[0]
-
+    scene, ens, chunk = settled_thesis_chunk(args.members, args.settle, args.chunk)
     sweep0 = int(np.asarray(ens.state.sweep)[0])
 
     def draws_only(sweeps, part):
@@ -87,9 +67,10 @@ def main(argv=None):
     sweeps = sweep0 + jnp.arange(args.chunk, dtype=jnp.int32)
     calls = {}
     for label, bits in (("jax.random.bits", jax_bits), ("hsjax.rng.bits", OWN_BITS)):
-        calls[("chunk", label)] = (traced_with(bits, chunk), (ens.state,))
+        calls[("chunk", label)] = (traced_with(rng_lib, "bits", bits, chunk), (ens.state,))
         for part in ("order", "trials"):
-            calls[(f"draws: {part}", label)] = (traced_with(bits, lambda s, p=part: draws_only(s, p)), (sweeps,))
+            calls[(f"draws: {part}", label)] = (traced_with(rng_lib, "bits", bits, lambda s, p=part: draws_only(s, p)),
+                                                (sweeps,))
     results = {key: jax.block_until_ready(fn(*a)) for key, (fn, a) in calls.items()}  # compile
     for what in ("chunk", "draws: order", "draws: trials"):
         a, b = (results[(what, lab)] for lab in ("jax.random.bits", "hsjax.rng.bits"))
@@ -97,10 +78,7 @@ def main(argv=None):
             if not np.array_equal(np.asarray(x), np.asarray(y)):
                 raise SystemExit(f"{what}: the two ways of making bits disagree")
     # the timed chunk's beds, rechecked in float64: no overlap, no centre outside the walls
-    for member in np.asarray(results[("chunk", "hsjax.rng.bits")].positions):
-        report = initial.check_configuration(scene, member)
-        if report["overlaps"] or report["outside"] or report["nonfinite"]:
-            raise SystemExit(f"the chunk's bed is not valid: {report}")
+    check_beds(scene, results[("chunk", "hsjax.rng.bits")].positions)
     times = {key: [] for key in calls}
     for _ in range(args.rounds):
         for key, (fn, a) in calls.items():

@@ -30,10 +30,10 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from profile_common import check_beds, settled_thesis_chunk, traced_with
 
-from hsjax import compacted, initial, run, space
-from hsjax.rules import contact_squared, inside_contact, own_move_tests
-from hsjax.scene import thesis_scene
+from hsjax import compacted, space
+from hsjax.rules import contact_squared, inside_contact
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROWS_SWEEP = compacted.compacted_sweep
@@ -41,22 +41,17 @@ ROWS_SWEEP = compacted.compacted_sweep
 
 def sphere_major_sweep(scene, order, displacement, log_u, positions, active, neighbours, diameters, weights,
                        params):
-    """The compacted sweep with sphere-major (N, 3) storage in its survivor loop (monodisperse,
-    athermal scenes with a periodic axis: what this script times)."""
-    if not scene.monodisperse or (scene.thermal and scene.has_gravity) or not any(scene.periodic):
-        raise ValueError("sphere_major_sweep: only monodisperse athermal scenes with a periodic axis")
+    """The compacted sweep with sphere-major (N, 3) storage in its survivor loop: the same own-move
+    tests and compaction (:func:`hsjax.compacted.survivors`), monodisperse scenes with a periodic
+    axis (what this script times)."""
+    if not scene.monodisperse or not any(scene.periodic):
+        raise ValueError("sphere_major_sweep: only monodisperse scenes with a periodic axis")
     n = positions.shape[0]
     dtype = positions.dtype
     num_neighbours = neighbours.shape[-1]
     side, inverse_side = space.periodic_sides(scene.box, scene.periodic, dtype)
-    old = positions[order]
-    trial = space.wrap_kernel(old + displacement, side, inverse_side)
-    passes = own_move_tests(scene, old, trial, diameters[order], weights[order], None, params.gravity_strength)
-    passes &= active[order] & ~params.frozen
-    count = jnp.sum(passes, dtype=jnp.int32)
-    slot = jnp.where(passes, jnp.cumsum(passes, dtype=jnp.int32) - 1, n)
-    sphere = jnp.full((n,), n, jnp.int32).at[slot].set(order.astype(jnp.int32), mode="drop")
-    target = jnp.zeros((n, 3), dtype).at[slot].set(trial, mode="drop")
+    count, sphere, target = compacted.survivors(scene, order, displacement, log_u, positions, active, diameters,
+                                                weights, params)
     flat = jnp.concatenate([positions, jnp.full((1, 3), jnp.nan, dtype)]).reshape(-1)
     nbr_pad = jnp.concatenate([neighbours, jnp.full((1, num_neighbours), n, jnp.int32)])
     axis3 = jnp.arange(3, dtype=jnp.int32)
@@ -82,17 +77,6 @@ def sphere_major_sweep(scene, order, displacement, log_u, positions, active, nei
     return flat[: 3 * n].reshape(n, 3), accepted
 
 
-def traced_with(kernel, fn):
-    """``fn`` jitted, traced while ``hsjax.compacted.compacted_sweep`` is ``kernel`` (restored)."""
-    def wrapped(*args):
-        compacted.compacted_sweep = kernel
-        try:
-            return fn(*args)
-        finally:
-            compacted.compacted_sweep = ROWS_SWEEP
-    return jax.jit(wrapped)
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--settle", type=int, default=2000, help="sweeps of the settled state")
@@ -103,24 +87,15 @@ def main(argv=None):
     for name in ("settle", "chunk", "rounds"):
         if getattr(args, name) < 1:
             parser.error(f"--{name}: expected an integer >= 1, got {getattr(args, name)}")
-    scene = thesis_scene()
-    start = np.asarray(initial.random_insertion(scene, 0))[None]
-    ens = run.run_sweeps(run.make_ensemble(scene, start, seed=0), args.settle, chunk=500).ensemble
-    table = run.member_table(ens, args.chunk)
-
-    def chunk(state):
-        return run.chunk_body(scene, ens.order_key, ens.member_keys, state, table, ens.diameters, ens.weights,
-                              None, jnp.int32(0), spec=ens.spec, cell_capacity=ens.cell_capacity,
-                              independent_orders=ens.independent_orders, monitor=None)[0]
+    scene, ens, chunk = settled_thesis_chunk(1, args.settle, args.chunk)
 
     labels = ("(N, 3) scalars", "rows x, y, z")
-    calls = {labels[0]: traced_with(sphere_major_sweep, chunk), labels[1]: traced_with(ROWS_SWEEP, chunk)}
+    calls = {label: traced_with(compacted, "compacted_sweep", kernel, chunk)
+             for label, kernel in zip(labels, (sphere_major_sweep, ROWS_SWEEP))}
     results = {label: jax.block_until_ready(fn(ens.state)) for label, fn in calls.items()}  # compile
     if not np.array_equal(np.asarray(results[labels[0]].positions), np.asarray(results[labels[1]].positions)):
         raise SystemExit("the two layouts disagree")
-    report = initial.check_configuration(scene, np.asarray(results[labels[1]].positions)[0])
-    if report["overlaps"] or report["outside"] or report["nonfinite"]:
-        raise SystemExit(f"the chunk's bed is not valid: {report}")
+    check_beds(scene, results[labels[1]].positions)
     times = {label: [] for label in labels}
     for _ in range(args.rounds):
         for label, fn in calls.items():
